@@ -1,0 +1,1 @@
+"""deployments layer (see DESIGN.md)."""

@@ -1,0 +1,1 @@
+"""Pure geometry over numpy arrays: camera projection, planes, point clouds."""

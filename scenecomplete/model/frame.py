@@ -1,0 +1,167 @@
+"""RGB-D frames and their ground truth.
+
+:class:`RGBDFrame` and :class:`SceneSample` hold arrays and live in one process: readers yield
+them, stages compute on them. :class:`FrameRef` is their serialisable twin, naming the stored
+images, and is what crosses process boundaries.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from scenecomplete.errors import InputError
+from scenecomplete.model.artifacts import ArtifactRef
+from scenecomplete.model.camera import CameraIntrinsics
+from scenecomplete.model.pose import Pose
+from scenecomplete.validation import check_scene_id
+
+if TYPE_CHECKING:
+    import trimesh
+
+
+@dataclass(frozen=True, eq=False)
+class RGBDFrame:
+    """One RGB-D observation.
+
+    Attributes:
+        scene_id: identifier safe to use as a storage key component.
+        rgb: ``(H, W, 3)`` uint8, RGB order.
+        depth: ``(H, W)`` float32 metres; 0 where the sensor returned nothing.
+        intrinsics: the camera that took both images (they are registered).
+        source: where the frame came from (a path or URL), for error messages.
+    """
+
+    scene_id: str
+    rgb: np.ndarray
+    depth: np.ndarray
+    intrinsics: CameraIntrinsics
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        where = self.source or self.scene_id
+        check_scene_id(self.scene_id, where)
+        if self.rgb.ndim != 3 or self.rgb.shape[2] != 3:
+            raise InputError(where, f"RGB image must be (H, W, 3), got shape {self.rgb.shape}")
+        if self.rgb.dtype != np.uint8:
+            raise InputError(where, f"RGB image must be uint8, got {self.rgb.dtype}")
+        if self.depth.ndim != 2:
+            raise InputError(where, f"depth image must be (H, W), got shape {self.depth.shape}")
+        if self.depth.dtype != np.float32:
+            raise InputError(where, f"depth must be float32 metres, got {self.depth.dtype}")
+        if self.rgb.shape[:2] != self.depth.shape:
+            raise InputError(
+                where,
+                f"RGB size {self.rgb.shape[1]}x{self.rgb.shape[0]} does not match depth size "
+                f"{self.depth.shape[1]}x{self.depth.shape[0]}",
+            )
+        if self.depth.shape != self.intrinsics.shape:
+            raise InputError(
+                where,
+                f"image size {self.depth.shape[1]}x{self.depth.shape[0]} does not match the camera's "
+                f"{self.intrinsics.width}x{self.intrinsics.height}",
+            )
+        if np.any(self.depth < 0):
+            raise InputError(where, "depth has negative values")
+        valid = np.isfinite(self.depth) & (self.depth > 0)
+        if not valid.any():
+            raise InputError(where, "depth is zero or NaN everywhere: no valid measurement")
+        self.rgb.setflags(write=False)
+        self.depth.setflags(write=False)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.depth.shape  # type: ignore[return-value]
+
+    @property
+    def valid_depth(self) -> np.ndarray:
+        """``(H, W)`` bool: where the depth is a real measurement."""
+        return np.isfinite(self.depth) & (self.depth > 0)
+
+
+@dataclass(eq=False)
+class GroundTruthObject:
+    """One annotated object of a scene.
+
+    Attributes:
+        object_id: the dataset's object (class) id.
+        instance_id: index of this instance within the scene (unique per scene).
+        name: human-readable object name.
+        pose: object-to-camera transform, metres.
+        mesh_source: path or URL of the object model, in the object frame.
+        mesh_unit_scale: factor that converts the model file's units to metres (0.001 for mm).
+        visible_mask: ``(H, W)`` bool, pixels where this object is the first surface seen.
+        amodal_mask: ``(H, W)`` bool, the object's full silhouette ignoring occluders.
+        visible_fraction: visible / amodal pixel count, where both masks are known.
+    """
+
+    object_id: int
+    instance_id: int
+    name: str
+    pose: Pose
+    mesh_source: str
+    mesh_unit_scale: float = 1.0
+    visible_mask: np.ndarray | None = None
+    amodal_mask: np.ndarray | None = None
+    visible_fraction: float | None = None
+    _mesh: "trimesh.Trimesh | None" = field(default=None, repr=False)
+
+    def load_mesh(self) -> "trimesh.Trimesh":
+        """The object model in its object frame, in metres (loaded once)."""
+        if self._mesh is None:
+            self._mesh = _load_mesh_in_metres(self.mesh_source, self.mesh_unit_scale)
+        return self._mesh
+
+    def mesh_in_camera(self) -> "trimesh.Trimesh":
+        """A copy of the model placed in the camera frame."""
+        mesh = self.load_mesh().copy()
+        mesh.apply_transform(self.pose.as_matrix())
+        return mesh
+
+
+@functools.lru_cache(maxsize=256)
+def _load_mesh_cached(source: str, unit_scale: float) -> "trimesh.Trimesh":
+    from scenecomplete.storage.codecs import load_mesh_file
+
+    mesh = load_mesh_file(source)
+    if unit_scale != 1.0:
+        mesh.apply_scale(unit_scale)
+    return mesh
+
+
+def _load_mesh_in_metres(source: str, unit_scale: float) -> "trimesh.Trimesh":
+    return _load_mesh_cached(source, float(unit_scale)).copy()
+
+
+@dataclass(eq=False)
+class GroundTruth:
+    """The annotation of one frame: every object with its pose, model and masks."""
+
+    objects: list[GroundTruthObject]
+    table_plane: np.ndarray | None = None
+    """``(4,)`` plane ``n . x + d = 0`` in the camera frame, normal pointing up, where known."""
+
+
+@dataclass(eq=False)
+class SceneSample:
+    """What a dataset reader yields: a frame and, where the format has it, its ground truth."""
+
+    frame: RGBDFrame
+    ground_truth: GroundTruth | None = None
+    dataset: str = ""
+
+
+class FrameRef(BaseModel):
+    """A stored RGB-D frame: serialisable, content-addressed."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    scene_id: str
+    rgb: ArtifactRef = Field(description="8-bit RGB PNG.")
+    depth: ArtifactRef = Field(description="float32 metres, NPY.")
+    intrinsics: CameraIntrinsics
+    source: str = Field(default="", description="Where the frame was read from.")
