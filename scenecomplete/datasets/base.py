@@ -63,14 +63,14 @@ def available_readers() -> dict[str, type[DatasetReader]]:
 
 def open_dataset(url: str, layout: str | None = None) -> DatasetReader:
     """Open ``url`` with the named reader, or the one that recognises its layout."""
+    fs, root = fsspec.core.url_to_fs(str(url))
+    if not fs.exists(root):
+        raise InputError(url, "path does not exist")
     readers = available_readers()
     if layout is not None:
         if layout not in readers:
             raise InputError(url, f"unknown dataset layout {layout!r} (known: {', '.join(sorted(readers))})")
         return readers[layout](url)
-    fs, root = fsspec.core.url_to_fs(str(url))
-    if not fs.exists(root):
-        raise InputError(url, "path does not exist")
     matches = [name for name, reader in sorted(readers.items()) if reader.detect(str(url))]
     if not matches:
         raise InputError(

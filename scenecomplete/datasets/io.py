@@ -11,7 +11,7 @@ import numpy as np
 from scenecomplete.errors import InputError
 
 if TYPE_CHECKING:
-    from scenecomplete.model import CameraIntrinsics
+    from scenecomplete.model import CameraIntrinsics, Pose, RGBDFrame
 
 
 def read_file_bytes(url: str) -> bytes:
@@ -105,3 +105,141 @@ def make_intrinsics(K: np.ndarray, width: int, height: int, source: str) -> "Cam
     except (ValidationError, ValueError) as error:
         reasons = "; ".join(e["msg"] for e in error.errors()) if isinstance(error, ValidationError) else str(error)
         raise InputError(source, f"invalid camera intrinsics: {reasons}") from error
+
+
+# ---------------------------------------------------------------------------------------------
+# Shared by the readers and the BOP writer: URL joins, listings, atomic writes, frame assembly.
+
+
+def join_url(base: str, *parts: str) -> str:
+    """``base/part/...`` for a local path or an fsspec URL (no normalisation of ``..``)."""
+    return "/".join([base.rstrip("/"), *(part.strip("/") for part in parts)])
+
+
+def list_children(fs: Any, path: str) -> list[tuple[str, bool]]:
+    """``(name, is_directory)`` of the entries directly under ``path``, sorted by name.
+
+    Hidden entries (a leading ``.``, e.g. ``.ipynb_checkpoints`` or a writer's temporary file)
+    are left out; a missing folder lists as empty. Reads no file contents.
+    """
+    try:
+        entries = fs.ls(path, detail=True)
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+    children = []
+    for entry in entries:
+        name = str(entry["name"]).rstrip("/").rsplit("/", 1)[-1]
+        if not name or name.startswith("."):
+            continue
+        children.append((name, entry.get("type") == "directory"))
+    return sorted(children)
+
+
+def write_bytes_atomic(url: str, data: bytes) -> None:
+    """Write ``data`` to ``url`` so that a reader never sees a partial file.
+
+    Locally: a hidden temporary file in the same folder, renamed into place (rename is atomic
+    within one filesystem). On object stores a single PUT is already all-or-nothing.
+    """
+    import os
+    import uuid
+
+    from fsspec.implementations.local import LocalFileSystem
+
+    fs, path = fsspec.core.url_to_fs(url)
+    if isinstance(fs, LocalFileSystem):
+        directory, name = os.path.split(path)
+        os.makedirs(directory or ".", exist_ok=True)
+        temporary = os.path.join(directory, f".{name}.{uuid.uuid4().hex}.partial")
+        try:
+            with open(temporary, "wb") as handle:
+                handle.write(data)
+                handle.flush()
+                os.fsync(handle.fileno())
+            os.replace(temporary, path)
+        finally:
+            if os.path.exists(temporary):
+                os.remove(temporary)
+    else:
+        parent = path.rsplit("/", 1)[0]
+        if parent:
+            fs.makedirs(parent, exist_ok=True)
+        fs.pipe_file(path, data)
+
+
+def make_pose(rotation: Any, translation_m: Any, source: str, what: str) -> "Pose":
+    """A :class:`Pose` from a rotation and a translation in metres, failing against ``source``.
+
+    Args:
+        rotation: 9 numbers (row-major) or a ``(3, 3)`` array.
+        translation_m: 3 numbers, metres.
+        source: the file the numbers came from.
+        what: which entry of the file, e.g. ``"image 3, object 0"``.
+    """
+    from pydantic import ValidationError
+
+    from scenecomplete.model import Pose
+
+    try:
+        R = np.asarray(rotation, dtype=np.float64)
+        t = np.asarray(translation_m, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise InputError(source, f"{what}: pose values are not numbers ({error})") from error
+    if R.size != 9 or t.size != 3:
+        raise InputError(source, f"{what}: expected a 3x3 rotation and 3 translation values, got {R.size} and {t.size}")
+    R = R.reshape(3, 3)
+    if np.all(np.isfinite(R)):
+        # Annotations are stored with a few decimals (BOP) or as float32 (GraspNet), so a
+        # rotation may miss orthonormality by rounding; snap it to the nearest rotation, but
+        # only when it is close: a far-off matrix is a wrong file, not rounding.
+        u, _, vt = np.linalg.svd(R)
+        nearest = u @ vt
+        if np.linalg.det(nearest) > 0 and np.abs(nearest - R).max() < 1e-3:
+            R = nearest
+    try:
+        return Pose.from_rotation_translation(R, t.reshape(3))
+    except (ValidationError, ValueError) as error:
+        reasons = "; ".join(e["msg"] for e in error.errors()) if isinstance(error, ValidationError) else str(error)
+        raise InputError(source, f"{what}: invalid pose ({reasons})") from error
+
+
+def check_image_size(image: np.ndarray, expected_hw: tuple[int, int], url: str, reference_url: str) -> None:
+    """Fail against ``url`` when ``image`` is not ``expected_hw`` = (H, W) of ``reference_url``."""
+    if tuple(image.shape[:2]) != tuple(expected_hw):
+        raise InputError(
+            url,
+            f"image size {image.shape[1]}x{image.shape[0]} does not match {reference_url} "
+            f"({expected_hw[1]}x{expected_hw[0]})",
+        )
+
+
+def build_frame(
+    scene_id: str,
+    rgb: np.ndarray,
+    depth_m: np.ndarray,
+    K: np.ndarray,
+    *,
+    rgb_url: str,
+    depth_url: str,
+    camera_url: str,
+    source: str,
+) -> "RGBDFrame":
+    """An :class:`RGBDFrame` from decoded arrays, each problem reported against its own file.
+
+    Args:
+        scene_id: the frame's id (checked).
+        rgb: ``(H, W, 3)`` uint8.
+        depth_m: ``(H, W)`` float32 metres, 0 where the sensor returned nothing.
+        K: ``(3, 3)`` intrinsic matrix in pixels.
+        rgb_url, depth_url, camera_url: the files the arrays came from, for messages.
+        source: what the frame as a whole came from (recorded on the frame).
+    """
+    from scenecomplete.model import RGBDFrame
+    from scenecomplete.validation import check_scene_id
+
+    check_scene_id(scene_id, source)
+    check_image_size(depth_m, rgb.shape[:2], depth_url, rgb_url)
+    if not np.any(np.isfinite(depth_m) & (depth_m > 0)):
+        raise InputError(depth_url, "depth is zero or NaN everywhere: no valid measurement")
+    intrinsics = make_intrinsics(K, width=rgb.shape[1], height=rgb.shape[0], source=camera_url)
+    return RGBDFrame(scene_id=scene_id, rgb=rgb, depth=depth_m, intrinsics=intrinsics, source=source)

@@ -1,0 +1,1 @@
+"""Stage backends, one subpackage per family (classical, foundation)."""

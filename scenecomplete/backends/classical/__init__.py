@@ -1,0 +1,1 @@
+"""The `classical` profile: CPU, no downloaded weights; geometry and image processing."""

@@ -1,0 +1,115 @@
+"""Pipeline configuration: one backend config per stage, named profiles, overrides."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
+
+from scenecomplete.errors import ConfigError
+from scenecomplete.stages.registry import STAGES, BackendConfig, load_backend_config
+
+PROFILES: dict[str, dict[str, str | dict[str, Any]]] = {
+    # CPU, no downloaded weights: runs anywhere, the default.
+    "classical": {stage: "classical" for stage in STAGES},
+    # The paper's models (GPU, local weights); missing packages or weights are a clear error.
+    "foundation": {
+        "enumerate": "vlm",
+        "segment": "grounded_sam2",
+        "inpaint": "diffusion",
+        "generate": "instantmesh",
+        "scale": "dinov2",
+        "register": "foundationpose",
+        "select": "classical",
+    },
+}
+
+
+class PipelineConfig(BaseModel):
+    """Which backend runs each stage, and how many hypotheses the generative stages sample."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    profile: str = Field(default="classical", description="Profile the stages came from, or 'custom'.")
+    seeds: int = Field(default=4, ge=1, le=64, description="Hypotheses per object (seeds of inpaint and generate).")
+    stages: dict[str, BackendConfig] = Field(description="Backend config per stage name.")
+
+    @field_validator("stages", mode="before")
+    @classmethod
+    def _load(cls, value: Any) -> dict[str, BackendConfig]:
+        if not isinstance(value, Mapping):
+            raise ValueError("stages must map stage names to backend configs")
+        missing = [stage for stage in STAGES if stage not in value]
+        unknown = [stage for stage in value if stage not in STAGES]
+        if missing or unknown:
+            raise ValueError(f"stages missing: {missing}, unknown: {unknown}")
+        return {stage: load_backend_config(stage, value[stage]) for stage in STAGES}
+
+    @field_serializer("stages")
+    def _describe(self, value: dict[str, BackendConfig]) -> dict[str, Any]:
+        return {stage: config.describe() for stage, config in value.items()}
+
+    def stage(self, name: str) -> BackendConfig:
+        """The backend config of one stage."""
+        return self.stages[name]
+
+
+def load_pipeline_config(
+    profile: str = "classical",
+    *,
+    seeds: int | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    config_file: str | Path | None = None,
+) -> PipelineConfig:
+    """A profile, then a YAML file, then ``stage.field=value`` overrides, each on top of the last.
+
+    A YAML file maps stage names to a backend name or ``{backend: name, field: value, ...}``,
+    and may set ``seeds``.
+    """
+    if profile not in PROFILES:
+        raise ConfigError(f"unknown profile {profile!r} (known: {', '.join(PROFILES)})")
+    specs: dict[str, dict[str, Any]] = {
+        stage: ({"backend": spec} if isinstance(spec, str) else dict(spec)) for stage, spec in PROFILES[profile].items()
+    }
+    custom = False
+    chosen_seeds = 4
+    if config_file is not None:
+        try:
+            document = yaml.safe_load(Path(config_file).read_text()) or {}
+        except (OSError, yaml.YAMLError) as error:
+            raise ConfigError(f"{config_file}: cannot read pipeline config ({error})") from error
+        if not isinstance(document, dict):
+            raise ConfigError(f"{config_file}: a pipeline config is a mapping of stage names")
+        for key, value in document.items():
+            if key == "seeds":
+                chosen_seeds = int(value)
+            elif key in STAGES:
+                spec = {"backend": value} if isinstance(value, str) else dict(value)
+                if spec.get("backend", specs[key]["backend"]) != specs[key]["backend"]:
+                    specs[key] = spec
+                else:
+                    specs[key].update(spec)
+                custom = True
+            else:
+                raise ConfigError(f"{config_file}: unknown key {key!r} (stages: {', '.join(STAGES)}, seeds)")
+    for dotted, value in (overrides or {}).items():
+        stage, _, field = dotted.partition(".")
+        if stage not in STAGES or not field:
+            raise ConfigError(f"override {dotted!r} must look like <stage>.<field> or <stage>.backend")
+        if field == "backend":
+            specs[stage] = {"backend": value}
+        else:
+            specs[stage][field] = value
+        custom = True
+    if seeds is not None:
+        chosen_seeds = seeds
+    return PipelineConfig(
+        profile="custom" if custom and _differs(specs, profile) else profile, seeds=chosen_seeds, stages=specs
+    )
+
+
+def _differs(specs: dict[str, dict[str, Any]], profile: str) -> bool:
+    base = PROFILES[profile]
+    return any(spec.get("backend") != (base[s] if isinstance(base[s], str) else base[s]["backend"]) for s, spec in specs.items())

@@ -1,0 +1,66 @@
+"""What each step returns: small, serialisable references (never arrays or meshes)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from scenecomplete.model import ArtifactRef, CameraIntrinsics, ObjectMask, ObjectPrompt, Pose
+
+
+class StepResult(BaseModel):
+    """Common fields: the computation's digest, whether this call computed it, and its cost."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    digest: str = Field(description="Artifact digest of this computation (see storage.keys).")
+    computed: bool = Field(default=True, description="False when the result came from the store.")
+    seconds: float = Field(default=0.0, ge=0.0, description="Compute time when it was computed.")
+
+
+class EnumerateResult(StepResult):
+    prompts: tuple[ObjectPrompt, ...]
+
+
+class SegmentResult(StepResult):
+    masks: tuple[ObjectMask, ...]
+    table_plane: tuple[float, float, float, float] | None
+    message: str = ""
+
+
+class InpaintResult(StepResult):
+    object_index: int
+    seed: int
+    amodal_mask: ArtifactRef
+    amodal_rgb: ArtifactRef
+    crop: tuple[int, int, int, int]
+
+
+class GenerateResult(StepResult):
+    object_index: int
+    seed: int
+    mesh: ArtifactRef = Field(description="Mesh in the generator's frame, PLY.")
+    view_pose: Pose
+    view_intrinsics: CameraIntrinsics
+    metric: bool
+
+
+class ScaleResult(StepResult):
+    object_index: int
+    seed: int
+    scale: float = Field(gt=0.0)
+
+
+class RegisterResult(StepResult):
+    object_index: int
+    seed: int
+    mesh: ArtifactRef = Field(description="Metric mesh in its object frame (centred), PLY.")
+    pose: Pose = Field(description="Object-to-camera pose.")
+    fitness: float
+    rmse: float
+    watertight: bool
+
+
+class SelectResult(StepResult):
+    ranking: dict[int, tuple[int, ...]] = Field(description="Per object, seeds best first.")
+    scores: dict[str, float] = Field(description="'<object>/<seed>' -> score.")
+    terms: dict[str, dict[str, float]] = Field(default_factory=dict)

@@ -1,0 +1,320 @@
+"""Storage-aware steps: one per stage, each a plain function the tasks layer wraps.
+
+A step reads its inputs from the store, derives the artifact digest of its computation from
+the inputs' content hashes, the backend's name, version and parameters, and the seed, and
+returns the stored result if there is one. Otherwise it runs the backend, writes the outputs,
+and writes ``result.json`` last, so a step interrupted half-way is simply recomputed.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+import numpy as np
+
+from scenecomplete.errors import InputError
+from scenecomplete.model import FrameRef, ObjectMask, Pose, RGBDFrame
+from scenecomplete.pipeline.results import (
+    EnumerateResult,
+    GenerateResult,
+    InpaintResult,
+    RegisterResult,
+    ScaleResult,
+    SegmentResult,
+    SelectResult,
+    StepResult,
+)
+from scenecomplete.stages.contracts import AmodalView, Candidate, GeneratedShape, GenerationInput, Registration, SceneContext
+from scenecomplete.stages.registry import BackendConfig
+from scenecomplete.stages.shared import bounding_box, lift_mask
+from scenecomplete.storage import ArtifactStore, artifact_digest, artifact_key, sha256_bytes
+from scenecomplete.storage.codecs import encode_npy, encode_png
+
+ResultT = TypeVar("ResultT", bound=StepResult)
+
+# ---------------------------------------------------------------------------- backends
+
+_built: dict[tuple[type, str], Any] = {}
+_build_lock = threading.Lock()
+
+
+def backend(config: BackendConfig) -> Any:
+    """The backend object for a config, built once per process and reused (models load once)."""
+    key = (type(config), config.model_dump_json())
+    with _build_lock:
+        if key not in _built:
+            _built[key] = config.build()
+        return _built[key]
+
+
+# ---------------------------------------------------------------------------- caching core
+
+
+def _run_cached(
+    store: ArtifactStore,
+    config: BackendConfig,
+    inputs: Sequence[str],
+    seed: int | None,
+    result_type: type[ResultT],
+    compute: Callable[[str, Callable[[str], str]], ResultT],
+) -> ResultT:
+    digest = artifact_digest(
+        stage=config.stage,
+        backend=config.name,
+        version=config.key_version(),
+        inputs=inputs,
+        params=config.key_params(),
+        seed=seed,
+    )
+    result_key = artifact_key(config.stage, config.name, digest, "result.json")
+    if store.exists(result_key):
+        return store.get_model(result_key, result_type).model_copy(update={"computed": False})
+    started = time.perf_counter()
+    result = compute(digest, lambda name: artifact_key(config.stage, config.name, digest, name))
+    result = result.model_copy(update={"digest": digest, "seconds": time.perf_counter() - started, "computed": True})
+    store.put_model(result_key, result)
+    return result
+
+
+# ---------------------------------------------------------------------------- loading
+
+
+def ingest_frame(store: ArtifactStore, frame: RGBDFrame) -> FrameRef:
+    """Copy a frame into the store by content (RGB as PNG, depth as float32 metres NPY)."""
+    rgb_bytes = encode_png(np.asarray(frame.rgb))
+    depth_bytes = encode_npy(np.asarray(frame.depth, dtype=np.float32))
+    rgb = store.put_bytes(f"inputs/{sha256_bytes(rgb_bytes)}.png", rgb_bytes, "image/png")
+    depth = store.put_bytes(f"inputs/{sha256_bytes(depth_bytes)}.npy", depth_bytes, "application/x-npy")
+    return FrameRef(scene_id=frame.scene_id, rgb=rgb, depth=depth, intrinsics=frame.intrinsics, source=frame.source)
+
+
+def load_frame(store: ArtifactStore, ref: FrameRef) -> RGBDFrame:
+    depth = store.get_array(ref.depth)
+    if depth.dtype != np.float32:
+        raise InputError(store.uri(ref.depth.key), f"stored depth must be float32, got {depth.dtype}")
+    return RGBDFrame(ref.scene_id, store.get_image(ref.rgb), depth, ref.intrinsics, source=ref.source)
+
+
+def _frame_inputs(ref: FrameRef) -> list[str]:
+    return [ref.rgb.sha256, ref.depth.sha256, ref.intrinsics.model_dump_json()]
+
+
+def load_context(store: ArtifactStore, frame_ref: FrameRef, segmentation: SegmentResult) -> SceneContext:
+    frame = load_frame(store, frame_ref)
+    masks = np.zeros((len(segmentation.masks), *frame.shape), dtype=bool)
+    for mask in segmentation.masks:
+        masks[mask.object_index] = store.get_mask(mask.mask)
+    plane = None if segmentation.table_plane is None else np.asarray(segmentation.table_plane, dtype=np.float64)
+    return SceneContext(frame=frame, table_plane=plane, masks=masks)
+
+
+def load_generation_input(
+    store: ArtifactStore, frame_ref: FrameRef, segmentation: SegmentResult, inpainted: InpaintResult
+) -> GenerationInput:
+    context = load_context(store, frame_ref, segmentation)
+    amodal = AmodalView(
+        mask=store.get_mask(inpainted.amodal_mask), rgb=store.get_image(inpainted.amodal_rgb), crop=inpainted.crop
+    )
+    index = inpainted.object_index
+    points = lift_mask(context.frame.depth, context.frame.intrinsics, context.masks[index])
+    return GenerationInput(object_index=index, context=context, amodal=amodal, points=points)
+
+
+# ---------------------------------------------------------------------------- steps
+
+
+def enumerate_objects(store: ArtifactStore, config: BackendConfig, frame_ref: FrameRef) -> EnumerateResult:
+    """Stage 1: text prompts naming the objects in the frame."""
+
+    def compute(digest: str, key: Callable[[str], str]) -> EnumerateResult:
+        prompts = backend(config).enumerate(load_frame(store, frame_ref))
+        return EnumerateResult(digest=digest, prompts=tuple(prompts))
+
+    return _run_cached(store, config, _frame_inputs(frame_ref), None, EnumerateResult, compute)
+
+
+def segment_objects(
+    store: ArtifactStore, config: BackendConfig, frame_ref: FrameRef, enumerated: EnumerateResult
+) -> SegmentResult:
+    """Stage 2: one non-overlapping visible mask per object, and the table plane."""
+
+    def compute(digest: str, key: Callable[[str], str]) -> SegmentResult:
+        segmentation = backend(config).segment(load_frame(store, frame_ref), list(enumerated.prompts))
+        masks = []
+        for index, segment in enumerate(segmentation.segments):
+            ref = store.put_mask(key(f"mask_{index:03d}.png"), segment.mask)
+            masks.append(
+                ObjectMask(
+                    object_index=index,
+                    prompt=segment.prompt,
+                    mask=ref,
+                    score=float(np.clip(segment.score, 0.0, 1.0)),
+                    bbox=bounding_box(segment.mask),
+                    area=int(segment.mask.sum()),
+                )
+            )
+        plane = None if segmentation.table_plane is None else tuple(float(v) for v in segmentation.table_plane)
+        return SegmentResult(digest=digest, masks=tuple(masks), table_plane=plane, message=segmentation.message)
+
+    return _run_cached(store, config, [*_frame_inputs(frame_ref), enumerated.digest], None, SegmentResult, compute)
+
+
+def inpaint_object(
+    store: ArtifactStore,
+    config: BackendConfig,
+    frame_ref: FrameRef,
+    segmentation: SegmentResult,
+    object_index: int,
+    seed: int,
+) -> InpaintResult:
+    """Stage 3: the object's amodal mask and appearance, for one seed."""
+
+    def compute(digest: str, key: Callable[[str], str]) -> InpaintResult:
+        context = load_context(store, frame_ref, segmentation)
+        view = backend(config).inpaint(context, object_index, seed)
+        return InpaintResult(
+            digest=digest,
+            object_index=object_index,
+            seed=seed,
+            amodal_mask=store.put_mask(key("amodal_mask.png"), view.mask),
+            amodal_rgb=store.put_image(key("amodal_rgb.png"), view.rgb),
+            crop=tuple(int(v) for v in view.crop),
+        )
+
+    inputs = [*_frame_inputs(frame_ref), segmentation.digest, f"object:{object_index}"]
+    return _run_cached(store, config, inputs, seed, InpaintResult, compute)
+
+
+def generate_shape(
+    store: ArtifactStore,
+    config: BackendConfig,
+    frame_ref: FrameRef,
+    segmentation: SegmentResult,
+    inpainted: InpaintResult,
+) -> GenerateResult:
+    """Stage 4: a closed mesh of the whole object from its amodal view, for one seed."""
+    seed = inpainted.seed
+
+    def compute(digest: str, key: Callable[[str], str]) -> GenerateResult:
+        request = load_generation_input(store, frame_ref, segmentation, inpainted)
+        shape: GeneratedShape = backend(config).generate(request, seed)
+        return GenerateResult(
+            digest=digest,
+            object_index=inpainted.object_index,
+            seed=seed,
+            mesh=store.put_mesh(key("mesh.ply"), shape.mesh),
+            view_pose=shape.view_pose,
+            view_intrinsics=shape.view_intrinsics,
+            metric=shape.metric,
+        )
+
+    return _run_cached(store, config, [inpainted.digest], seed, GenerateResult, compute)
+
+
+def _shape(store: ArtifactStore, generated: GenerateResult) -> GeneratedShape:
+    return GeneratedShape(
+        mesh=store.get_mesh(generated.mesh),
+        view_pose=generated.view_pose,
+        view_intrinsics=generated.view_intrinsics,
+        metric=generated.metric,
+    )
+
+
+def scale_shape(
+    store: ArtifactStore,
+    config: BackendConfig,
+    frame_ref: FrameRef,
+    segmentation: SegmentResult,
+    inpainted: InpaintResult,
+    generated: GenerateResult,
+) -> ScaleResult:
+    """Stage 5: the factor that takes the generated mesh to metres."""
+
+    def compute(digest: str, key: Callable[[str], str]) -> ScaleResult:
+        request = load_generation_input(store, frame_ref, segmentation, inpainted)
+        factor = float(backend(config).scale(request, _shape(store, generated)))
+        if not np.isfinite(factor) or factor <= 0:
+            raise ValueError(f"{config.name} scale backend returned an invalid scale {factor}")
+        return ScaleResult(digest=digest, object_index=generated.object_index, seed=generated.seed, scale=factor)
+
+    return _run_cached(store, config, [generated.digest], generated.seed, ScaleResult, compute)
+
+
+def register_shape(
+    store: ArtifactStore,
+    config: BackendConfig,
+    frame_ref: FrameRef,
+    segmentation: SegmentResult,
+    inpainted: InpaintResult,
+    generated: GenerateResult,
+    scaled: ScaleResult,
+) -> RegisterResult:
+    """Stage 6: the metric mesh's 6-DoF pose against the object's partial cloud.
+
+    The stored mesh is re-centred on its bounding-box centre so that the object frame is
+    meaningful to a user (the pose's translation is where the object is).
+    """
+
+    def compute(digest: str, key: Callable[[str], str]) -> RegisterResult:
+        request = load_generation_input(store, frame_ref, segmentation, inpainted)
+        mesh = store.get_mesh(generated.mesh)
+        mesh.apply_scale(scaled.scale)
+        view = generated.view_pose.as_matrix()
+        view[:3, 3] *= scaled.scale  # the default view's distance scales with the mesh
+        registration: Registration = backend(config).register(request, mesh, Pose.from_matrix(view))
+        centre = mesh.bounds.mean(axis=0)
+        mesh.apply_translation(-centre)
+        recentre = np.eye(4)
+        recentre[:3, 3] = centre
+        pose = Pose.from_matrix(registration.pose.as_matrix() @ recentre)
+        return RegisterResult(
+            digest=digest,
+            object_index=generated.object_index,
+            seed=generated.seed,
+            mesh=store.put_mesh(key("mesh.ply"), mesh),
+            pose=pose,
+            fitness=float(registration.fitness),
+            rmse=float(registration.rmse),
+            watertight=bool(mesh.is_watertight),
+        )
+
+    return _run_cached(store, config, [scaled.digest], generated.seed, RegisterResult, compute)
+
+
+def select_scene(
+    store: ArtifactStore,
+    config: BackendConfig,
+    frame_ref: FrameRef,
+    segmentation: SegmentResult,
+    registered: Sequence[RegisterResult],
+) -> SelectResult:
+    """Selection: rank every object's hypotheses, jointly across objects."""
+    ordered = sorted(registered, key=lambda r: (r.object_index, r.seed))
+
+    def compute(digest: str, key: Callable[[str], str]) -> SelectResult:
+        context = load_context(store, frame_ref, segmentation)
+        candidates = []
+        for result in ordered:
+            mesh = store.get_mesh(result.mesh)
+            mesh.apply_transform(result.pose.as_matrix())
+            candidates.append(
+                Candidate(
+                    object_index=result.object_index,
+                    hypothesis_index=result.seed,
+                    mesh_in_camera=mesh,
+                    registration=Registration(pose=result.pose, fitness=result.fitness, rmse=result.rmse),
+                )
+            )
+        selection = backend(config).select(context, candidates)
+        return SelectResult(
+            digest=digest,
+            ranking={index: tuple(order) for index, order in selection.ranking.items()},
+            scores={f"{o}/{h}": float(s) for (o, h), s in selection.scores.items()},
+            terms={f"{o}/{h}": {k: float(v) for k, v in t.items()} for (o, h), t in selection.terms.items()},
+        )
+
+    inputs = [*_frame_inputs(frame_ref), segmentation.digest, *(r.digest for r in ordered)]
+    return _run_cached(store, config, inputs, None, SelectResult, compute)

@@ -1,0 +1,85 @@
+"""Backend configs and the plugin registry.
+
+A backend is chosen by a small pydantic config (nerfstudio style): the config names the backend,
+holds its parameters, and ``build()`` returns the backend object. Configs are registered as
+entry points in the ``scenecomplete.backends`` group under ``<stage>.<name>``, so a new model
+is a plugin, not an edit to a switch statement.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from importlib.metadata import entry_points
+from typing import Any, ClassVar
+
+from pydantic import BaseModel, ConfigDict
+
+from scenecomplete.errors import ConfigError
+
+STAGES = ("enumerate", "segment", "inpaint", "generate", "scale", "register", "select")
+ENTRY_POINT_GROUP = "scenecomplete.backends"
+
+
+class BackendConfig(BaseModel):
+    """Base of every backend config. Subclasses set ``stage``, ``name`` and ``version``.
+
+    Every field that changes the output is part of the artifact key, so two configs that differ
+    in one parameter never share a cached result.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    stage: ClassVar[str]
+    name: ClassVar[str]
+    version: ClassVar[str]
+    """Bump when the backend's output changes for the same inputs (code or weights)."""
+
+    def build(self) -> Any:
+        """Construct the backend object (load models here, once per process)."""
+        raise NotImplementedError
+
+    def key_version(self) -> str:
+        """Version string that enters artifact keys; weights-backed configs add a digest."""
+        return self.version
+
+    def key_params(self) -> dict[str, Any]:
+        """Parameters that enter artifact keys (all fields by default)."""
+        return self.model_dump(mode="json")
+
+    def describe(self) -> dict[str, Any]:
+        """``{"backend": name, **fields}``: the form a profile or YAML file uses."""
+        return {"backend": self.name, **self.model_dump(mode="json")}
+
+
+@cache
+def available_backends() -> dict[str, dict[str, type[BackendConfig]]]:
+    """Registered backend configs by stage and name."""
+    found: dict[str, dict[str, type[BackendConfig]]] = {stage: {} for stage in STAGES}
+    for entry in entry_points(group=ENTRY_POINT_GROUP):
+        stage, _, name = entry.name.partition(".")
+        if stage not in found or not name:
+            continue
+        found[stage][name] = entry.load()
+    return found
+
+
+def load_backend_config(stage: str, spec: str | dict[str, Any] | BackendConfig) -> BackendConfig:
+    """A config from a name (``"geometric"``), a mapping (``{"backend": "geometric", ...}``) or a config."""
+    if stage not in STAGES:
+        raise ConfigError(f"unknown stage {stage!r} (stages: {', '.join(STAGES)})")
+    if isinstance(spec, BackendConfig):
+        if spec.stage != stage:
+            raise ConfigError(f"a {spec.stage} backend ({spec.name}) cannot run the {stage} stage")
+        return spec
+    if isinstance(spec, str):
+        spec = {"backend": spec}
+    fields = dict(spec)
+    name = fields.pop("backend", None)
+    backends = available_backends()[stage]
+    if name not in backends:
+        known = ", ".join(sorted(backends)) or "none installed"
+        raise ConfigError(f"unknown {stage} backend {name!r} (known: {known})")
+    try:
+        return backends[name](**fields)
+    except ValueError as error:
+        raise ConfigError(f"invalid {stage} backend config for {name!r}: {error}") from error
