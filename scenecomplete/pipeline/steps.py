@@ -53,15 +53,40 @@ def backend(config: BackendConfig) -> Any:
 # ---------------------------------------------------------------------------- caching core
 
 
-def _run_cached(
-    store: ArtifactStore,
-    config: BackendConfig,
-    inputs: Sequence[str],
-    seed: int | None,
-    result_type: type[ResultT],
-    compute: Callable[[str, Callable[[str], str]], ResultT],
-) -> ResultT:
-    digest = artifact_digest(
+def _identity(stage: str, args: Sequence[Any]) -> tuple[list[str], int | None]:
+    """The content hashes a stage's computation depends on, and its seed, from the step's arguments."""
+    if stage == "enumerate":
+        (frame_ref,) = args
+        return _frame_inputs(frame_ref), None
+    if stage == "segment":
+        frame_ref, enumerated = args
+        return [*_frame_inputs(frame_ref), enumerated.digest], None
+    if stage == "inpaint":
+        frame_ref, segmentation, object_index, seed = args
+        return [*_frame_inputs(frame_ref), segmentation.digest, f"object:{object_index}"], seed
+    if stage == "generate":
+        _, _, inpainted = args
+        return [inpainted.digest], inpainted.seed
+    if stage == "scale":
+        generated = args[-1]
+        return [generated.digest], generated.seed
+    if stage == "register":
+        scaled = args[-1]
+        return [scaled.digest], scaled.seed
+    if stage == "select":
+        frame_ref, segmentation, registered = args
+        ordered = sorted(registered, key=lambda r: (r.object_index, r.seed))
+        return [*_frame_inputs(frame_ref), segmentation.digest, *(r.digest for r in ordered)], None
+    raise ValueError(f"unknown stage {stage!r}")
+
+
+def step_digest(config: BackendConfig, *args: Any) -> str:
+    """The artifact digest of a step call: the step's cache key, in and out of Prefect.
+
+    ``args`` are the step's arguments after ``store`` and ``config``.
+    """
+    inputs, seed = _identity(config.stage, args)
+    return artifact_digest(
         stage=config.stage,
         backend=config.name,
         version=config.key_version(),
@@ -69,6 +94,16 @@ def _run_cached(
         params=config.key_params(),
         seed=seed,
     )
+
+
+def _run_cached(
+    store: ArtifactStore,
+    config: BackendConfig,
+    args: Sequence[Any],
+    result_type: type[ResultT],
+    compute: Callable[[str, Callable[[str], str]], ResultT],
+) -> ResultT:
+    digest = step_digest(config, *args)
     result_key = artifact_key(config.stage, config.name, digest, "result.json")
     if store.exists(result_key):
         return store.get_model(result_key, result_type).model_copy(update={"computed": False})
@@ -133,7 +168,7 @@ def enumerate_objects(store: ArtifactStore, config: BackendConfig, frame_ref: Fr
         prompts = backend(config).enumerate(load_frame(store, frame_ref))
         return EnumerateResult(digest=digest, prompts=tuple(prompts))
 
-    return _run_cached(store, config, _frame_inputs(frame_ref), None, EnumerateResult, compute)
+    return _run_cached(store, config, (frame_ref,), EnumerateResult, compute)
 
 
 def segment_objects(
@@ -159,7 +194,7 @@ def segment_objects(
         plane = None if segmentation.table_plane is None else tuple(float(v) for v in segmentation.table_plane)
         return SegmentResult(digest=digest, masks=tuple(masks), table_plane=plane, message=segmentation.message)
 
-    return _run_cached(store, config, [*_frame_inputs(frame_ref), enumerated.digest], None, SegmentResult, compute)
+    return _run_cached(store, config, (frame_ref, enumerated), SegmentResult, compute)
 
 
 def inpaint_object(
@@ -184,8 +219,7 @@ def inpaint_object(
             crop=tuple(int(v) for v in view.crop),
         )
 
-    inputs = [*_frame_inputs(frame_ref), segmentation.digest, f"object:{object_index}"]
-    return _run_cached(store, config, inputs, seed, InpaintResult, compute)
+    return _run_cached(store, config, (frame_ref, segmentation, object_index, seed), InpaintResult, compute)
 
 
 def generate_shape(
@@ -211,7 +245,7 @@ def generate_shape(
             metric=shape.metric,
         )
 
-    return _run_cached(store, config, [inpainted.digest], seed, GenerateResult, compute)
+    return _run_cached(store, config, (frame_ref, segmentation, inpainted), GenerateResult, compute)
 
 
 def _shape(store: ArtifactStore, generated: GenerateResult) -> GeneratedShape:
@@ -240,7 +274,7 @@ def scale_shape(
             raise ValueError(f"{config.name} scale backend returned an invalid scale {factor}")
         return ScaleResult(digest=digest, object_index=generated.object_index, seed=generated.seed, scale=factor)
 
-    return _run_cached(store, config, [generated.digest], generated.seed, ScaleResult, compute)
+    return _run_cached(store, config, (frame_ref, segmentation, inpainted, generated), ScaleResult, compute)
 
 
 def register_shape(
@@ -281,7 +315,7 @@ def register_shape(
             watertight=bool(mesh.is_watertight),
         )
 
-    return _run_cached(store, config, [scaled.digest], generated.seed, RegisterResult, compute)
+    return _run_cached(store, config, (frame_ref, segmentation, inpainted, generated, scaled), RegisterResult, compute)
 
 
 def select_scene(
@@ -316,5 +350,4 @@ def select_scene(
             terms={f"{o}/{h}": {k: float(v) for k, v in t.items()} for (o, h), t in selection.terms.items()},
         )
 
-    inputs = [*_frame_inputs(frame_ref), segmentation.digest, *(r.digest for r in ordered)]
-    return _run_cached(store, config, inputs, None, SelectResult, compute)
+    return _run_cached(store, config, (frame_ref, segmentation, registered), SelectResult, compute)

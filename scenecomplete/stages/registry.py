@@ -38,6 +38,10 @@ class BackendConfig(BaseModel):
         """Construct the backend object (load models here, once per process)."""
         raise NotImplementedError
 
+    def uses_gpu(self) -> bool:
+        """Whether this backend runs a model on a GPU (its tasks are then metered by the gpu limit)."""
+        return False
+
     def key_version(self) -> str:
         """Version string that enters artifact keys; weights-backed configs add a digest."""
         return self.version

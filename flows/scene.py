@@ -1,0 +1,66 @@
+"""Reconstruct one scene, every stage its own Prefect task.
+
+enumerate and segment run once; then each object fans out over seeds through inpaint,
+generate, scale and register; select chooses the scene jointly across objects, and the
+manifest is committed last. Reruns hit the cache at every stage that did not change.
+"""
+
+from __future__ import annotations
+
+from prefect import flow
+from prefect.artifacts import create_markdown_artifact
+
+from scenecomplete.model import SceneManifest
+from scenecomplete.pipeline.config import PipelineConfig, load_pipeline_config
+from scenecomplete.pipeline.graph import reconstruct_scene
+from scenecomplete.storage import ArtifactStore
+from tasks.scenes import ingest_task
+from tasks.stages import PrefectExecutor
+
+
+@flow(name="reconstruct-scene", flow_run_name="scene-{scene_id}")
+def reconstruct_scene_flow(
+    dataset_url: str,
+    scene_id: str,
+    out_url: str,
+    layout: str | None = None,
+    config: PipelineConfig | None = None,
+) -> SceneManifest:
+    """Reconstruct ``scene_id`` of the dataset at ``dataset_url`` into the store at ``out_url``."""
+    config = config or load_pipeline_config()
+    store = ArtifactStore(out_url)
+    frame_ref = ingest_task(dataset_url, layout, scene_id, store)
+    manifest = reconstruct_scene(frame_ref, config, store, PrefectExecutor())
+    create_markdown_artifact(
+        key=_artifact_key(f"scene-{scene_id}"), markdown=scene_summary_markdown(manifest, store), description=f"Scene {scene_id}"
+    )
+    return manifest
+
+
+def scene_summary_markdown(manifest: SceneManifest, store: ArtifactStore) -> str:
+    lines = [
+        f"# Scene {manifest.scene_id}: {manifest.status.value}",
+        "",
+        f"profile `{manifest.profile}`, {len(manifest.objects)} object(s). {manifest.message}",
+        "",
+        "| object | prompt | hypotheses | best score | position (m) |",
+        "|---|---|---|---|---|",
+    ]
+    for placed in manifest.objects:
+        t = placed.pose.translation
+        score = placed.hypotheses[0].score if placed.hypotheses else None
+        lines.append(
+            f"| {placed.object_index} | {placed.prompt.text} | {len(placed.hypotheses)} | "
+            f"{'' if score is None else f'{score:.3f}'} | ({t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f}) |"
+        )
+    if "preview" in manifest.files:
+        lines += ["", f"Preview: {store.uri(manifest.files['preview'].key)}"]
+    if manifest.timings:
+        lines += ["", "| stage | seconds | computed calls |", "|---|---|---|"]
+        lines += [f"| {t.stage} | {t.seconds:.2f} | {t.calls} |" for t in manifest.timings]
+    return "\n".join(lines)
+
+
+def _artifact_key(text: str) -> str:
+    """Prefect artifact keys allow lowercase letters, digits and dashes only."""
+    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")[:100] or "scene"

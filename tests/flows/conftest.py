@@ -1,0 +1,38 @@
+"""One real Prefect API server for every flow test of the session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.pipeline.simple_backends import box_frame
+
+
+@pytest.fixture(scope="session", autouse=True)
+def prefect_server():
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield
+
+
+def write_upstream_scene(root: Path, frame) -> Path:
+    """Write a frame in the upstream SceneComplete layout (rgb.png, depth.png in mm, cam_K.txt)."""
+    folder = root / frame.scene_id
+    folder.mkdir(parents=True)
+    cv2.imwrite(str(folder / "rgb.png"), np.ascontiguousarray(frame.rgb[:, :, ::-1]))
+    cv2.imwrite(str(folder / "depth.png"), np.round(frame.depth * 1000).astype(np.uint16))
+    np.savetxt(folder / "cam_K.txt", frame.intrinsics.matrix)
+    return folder
+
+
+@pytest.fixture
+def box_dataset(tmp_path) -> Path:
+    """Three tiny scenes of boxes in front of a table, in the upstream layout."""
+    root = tmp_path / "dataset"
+    for index, boxes in enumerate([((-0.1, 0.0), (0.1, 0.02)), ((0.0, 0.0),), ((-0.12, 0.03), (0.0, -0.02), (0.12, 0.0))]):
+        write_upstream_scene(root, box_frame(f"scene{index}", boxes=boxes))
+    return root
