@@ -25,7 +25,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 console = Console(stderr=True)
-out = Console()
+stdout = Console()
 
 
 @app.callback()
@@ -54,13 +54,152 @@ def inspect(
     try:
         reader = open_dataset(path, layout)
         scene_ids = reader.scene_ids()
-        out.print(f"[bold]{path}[/]: {reader.name} layout, {len(scene_ids)} frame(s)")
+        stdout.print(f"[bold]{path}[/]: {reader.name} layout, {len(scene_ids)} frame(s)")
         for scene_id in scene_ids[:limit]:
             _describe(reader.read(scene_id))
         if len(scene_ids) > limit:
-            out.print(f"... and {len(scene_ids) - limit} more (use --limit)")
+            stdout.print(f"... and {len(scene_ids) - limit} more (use --limit)")
     except SceneCompleteError as error:
         _fail(error)
+
+
+def _parse_overrides(values: list[str]) -> dict[str, object]:
+    import yaml
+
+    overrides: dict[str, object] = {}
+    for item in values:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise typer.BadParameter(f"--set takes stage.field=value, got {item!r}")
+        overrides[key.strip()] = yaml.safe_load(raw)
+    return overrides
+
+
+@app.command()
+def run(
+    input: Annotated[str, typer.Argument(help="A frame folder or dataset (any reader's layout), path or URL.")],
+    out: Annotated[str, typer.Option("--out", help="Where results go: a path, file://, s3://bucket/prefix, ...")],
+    profile: Annotated[str, typer.Option(help="Backend profile: classical (CPU, default) or foundation (GPU).")] = "classical",
+    seeds: Annotated[int, typer.Option(help="Hypotheses per object (seeds of inpaint and generate).")] = 4,
+    scene: Annotated[Optional[list[str]], typer.Option(help="Only these scene ids (repeatable).")] = None,
+    layout: Annotated[Optional[str], typer.Option(help="Reader to use; detected if omitted.")] = None,
+    config: Annotated[Optional[str], typer.Option(help="YAML file of per-stage backend settings.")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one setting: stage.field=value.")] = None,
+) -> None:
+    """Reconstruct every frame of INPUT in this process (no Prefect server needed).
+
+    Each scene's result lands under OUT/scenes/<scene_id>/: scene.glb, objects/*.ply,
+    poses.json, preview.png and manifest.json (written last).
+    """
+    from rich.progress import Progress
+
+    from scenecomplete.datasets import open_dataset
+    from scenecomplete.pipeline.config import load_pipeline_config
+    from scenecomplete.pipeline.runner import reconstruct_frame
+    from scenecomplete.storage import ArtifactStore
+
+    try:
+        pipeline = load_pipeline_config(profile, seeds=seeds, overrides=_parse_overrides(set_ or []), config_file=config)
+        reader = open_dataset(input, layout)
+        store = ArtifactStore(out)
+        scene_ids = scene or reader.scene_ids()
+        failed = 0
+        with Progress(console=console) as progress:
+            bar = progress.add_task("reconstructing", total=len(scene_ids))
+            for scene_id in scene_ids:
+                progress.update(bar, description=f"scene {scene_id}")
+                try:
+                    manifest = reconstruct_frame(reader.read(scene_id).frame, pipeline, store)
+                except SceneCompleteError as error:
+                    failed += 1
+                    console.print(f"[red]scene {scene_id} failed:[/] {error}")
+                else:
+                    note = f" — {manifest.message}" if manifest.message else ""
+                    stdout.print(f"{scene_id}: {manifest.status.value}, {len(manifest.objects)} object(s) → "
+                              f"{store.uri(store.scene_prefix(scene_id))}{note}")
+                progress.advance(bar)
+        if failed:
+            console.print(f"[red]{failed} of {len(scene_ids)} scene(s) failed[/]")
+            raise typer.Exit(code=1)
+    except SceneCompleteError as error:
+        _fail(error)
+
+
+@app.command()
+def benchmark(
+    out: Annotated[str, typer.Option("--out", help="Folder for the report, JSON and plots.")] = "benchmark-results",
+    dataset: Annotated[Optional[str], typer.Option(help="A BOP or GraspNet-1B root; default: the 20 generated scenes.")] = None,
+    method: Annotated[Optional[list[str]], typer.Option(help="partial, partial_hull, hull_extrude, oracle, pipeline (repeatable).")] = None,
+    profile: Annotated[str, typer.Option(help="Profile of the pipeline method.")] = "classical",
+    seeds: Annotated[int, typer.Option(help="Hypotheses per object for the pipeline method.")] = 4,
+    limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
+) -> None:
+    """Score methods on a benchmark set: MIoU, CD, MMD-EMD, GC, per object and per category.
+
+    Writes OUT/report.md (the paper's table and the ratios to PartialDecomp), summary.json,
+    scenes/*.json, plots and previews/. The default set is built once under the user cache.
+    """
+    from pathlib import Path
+
+    from rich.progress import Progress
+
+    from scenecomplete.benchmark.run import run_benchmark
+
+    methods = method or ["partial", "partial_hull", "hull_extrude", "oracle", "pipeline"]
+    try:
+        with Progress(console=console) as progress:
+            bar = progress.add_task("benchmark", total=limit)
+
+            def advance(scene_id: str) -> None:
+                progress.update(bar, description=f"scene {scene_id}", advance=1)
+
+            summary = run_benchmark(Path(out), dataset_url=dataset, methods=methods, profile=profile, seeds=seeds,
+                                    limit=limit, progress=advance)
+    except SceneCompleteError as error:
+        _fail(error)
+    out_table = Table(title=f"{summary['scenes']} scene(s) — {out}/report.md")
+    for column in ("method", "MIoU", "CD x1e4", "MMD-EMD x1e2", "GC %"):
+        out_table.add_column(column)
+    for name, row in summary["methods"].items():
+        out_table.add_row(name, f"{row['miou']:.3f}", f"{row['cd'] * 1e4:.2f}", f"{row['mmd_emd'] * 1e2:.2f}", f"{row['gc']:.1f}")
+    stdout.print(out_table)
+
+
+@app.command()
+def demo(
+    out: Annotated[str, typer.Option("--out", help="Folder for the demo's input and results.")] = "demo-output",
+    seed: Annotated[int, typer.Option(help="Seed of the generated tabletop scene.")] = 3,
+    seeds: Annotated[int, typer.Option(help="Hypotheses per object.")] = 4,
+) -> None:
+    """Build one YCB tabletop scene, reconstruct it with the classical profile, score it.
+
+    Writes the scene as a BOP dataset under OUT/input, the reconstruction (scene.glb,
+    objects/*.ply, poses.json, preview.png, manifest.json) under OUT/pipeline-store/scenes/, and
+    prints the metrics beside the HullExtrude reference and the raw partial cloud.
+    """
+    from pathlib import Path
+
+    from scenecomplete.benchmark.run import ensure_default_set, run_benchmark
+
+    root = Path(out)
+    try:
+        with console.status(f"generating scene {seed} (YCB meshes, RealSense-like noise)"):
+            dataset = ensure_default_set(root / "input", seeds=[seed])
+        with console.status("reconstructing and scoring"):
+            summary = run_benchmark(
+                root, dataset_url=str(dataset), methods=["partial", "hull_extrude", "pipeline"], seeds=seeds, limit=1
+            )
+    except SceneCompleteError as error:
+        _fail(error)
+    table = Table(title="demo scene")
+    for column in ("method", "MIoU ↑", "CD x1e4 ↓", "GC % ↓", "objects"):
+        table.add_column(column)
+    for name, row in summary["methods"].items():
+        table.add_row(name, f"{row['miou']:.3f}", f"{row['cd'] * 1e4:.2f}", f"{row['gc']:.1f}", str(row["objects"]))
+    stdout.print(table)
+    scene_dir = next((root / "pipeline-store" / "scenes").iterdir())
+    stdout.print(f"reconstruction: {scene_dir}/ (scene.glb, objects/, poses.json, preview.png, manifest.json)")
+    stdout.print(f"report: {root / 'report.md'}")
 
 
 def _describe(sample) -> None:
@@ -83,7 +222,7 @@ def _describe(sample) -> None:
                 f"object {gt.instance_id}",
                 f"{gt.name} (id {gt.object_id}) at ({t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f}) m{pixels}{visible}",
             )
-    out.print(table)
+    stdout.print(table)
 
 
 def main() -> None:  # pragma: no cover - console entry point wrapper

@@ -1,0 +1,159 @@
+"""Reference methods the pipeline is measured against (DESIGN.md, Evaluation).
+
+* **PartialDecomp** — the paper's baseline: each object's raw partial point cloud. Volume
+  metrics need a closed shape, so the points are voxelised (``PARTIAL_VOXEL`` = 5 mm, about the
+  sensor's noise at these distances, dilated by one voxel so the shell has no holes) and closed
+  by marching cubes: a shell as thick as the measurement is uncertain — generous for a surface.
+* **PartialHull** — a stronger reading of the same baseline: the convex hull of each object's
+  partial cloud. It fills the wedge between the visible faces without any knowledge the camera
+  did not have (no table, no symmetry); reported so that no claim rests on a weak baseline.
+* **HullExtrude** — the strong simple reference: each object's observed points plus their drop
+  onto the table plane, convex hull. Uses ground-truth masks, so it is an upper reference for
+  what the same idea would do with a perfect segmenter.
+* **Oracle** — the ground-truth meshes: a sanity bound (MIoU 1, GC 0).
+
+PartialDecomp and HullExtrude use ground-truth visible masks and the observed (noisy) depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from scenecomplete.geometry.plane import fit_plane_ransac, orient_plane, signed_distance
+from scenecomplete.model import RGBDFrame, SceneSample
+from scenecomplete.stages.shared import lift_mask
+
+MIN_POINTS = 8
+PARTIAL_VOXEL = 0.005
+
+
+@dataclass(frozen=True, eq=False)
+class Reconstruction:
+    """A method's output for one frame: camera-frame closed meshes and their visible masks.
+
+    ``source_index[k]`` is the ground-truth object a baseline mesh was built from (None when
+    the method found the object itself, as the pipeline does).
+    """
+
+    meshes: list[trimesh.Trimesh]
+    masks: np.ndarray
+    source_index: list[int | None]
+    table_plane: np.ndarray | None
+
+
+def estimate_table_plane(frame: RGBDFrame, object_masks: np.ndarray, seed: int = 0) -> np.ndarray | None:
+    """The table plane from the pixels that are not on any object (RANSAC), normal towards the camera.
+
+    Ground-truth formats (BOP, GraspNet-1B) do not record the table; its plane is what every
+    pixel that is not an object says it is.
+    """
+    background = frame.valid_depth & ~np.any(object_masks, axis=0) if len(object_masks) else frame.valid_depth
+    from scenecomplete.geometry.camera import backproject
+
+    points = backproject(frame.depth, frame.intrinsics, background)
+    if len(points) < 100:
+        return None
+    fit = fit_plane_ransac(points, np.random.default_rng(seed), threshold=0.006)
+    return orient_plane(fit.plane)
+
+
+def _hull(points: np.ndarray) -> trimesh.Trimesh | None:
+    if len(points) < MIN_POINTS:
+        return None
+    try:
+        hull = trimesh.convex.convex_hull(points)
+    except Exception:  # qhull fails on degenerate (planar/collinear) sets
+        jitter = np.random.default_rng(0).normal(scale=1e-4, size=points.shape)
+        hull = trimesh.convex.convex_hull(points + jitter)
+    return hull if hull.is_watertight and hull.volume > 0 else None
+
+
+def _gt_masks(sample: SceneSample) -> np.ndarray:
+    gt = sample.ground_truth
+    if gt is None or any(o.visible_mask is None for o in gt.objects):
+        raise ValueError(f"{sample.frame.scene_id}: baselines need ground-truth visible masks")
+    return np.stack([o.visible_mask.astype(bool) for o in gt.objects])
+
+
+def _voxel_shell(points: np.ndarray) -> trimesh.Trimesh | None:
+    """Closed surface around the voxels the points occupy (one voxel of dilation)."""
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    if len(points) < MIN_POINTS:
+        return None
+    origin = points.min(axis=0) - 2 * PARTIAL_VOXEL
+    index = np.floor((points - origin) / PARTIAL_VOXEL).astype(int)
+    grid = np.zeros(index.max(axis=0) + 3, dtype=bool)
+    grid[tuple(index.T)] = True
+    grid = ndimage.binary_dilation(grid)
+    vertices, faces, _, _ = marching_cubes(np.pad(grid, 1).astype(np.float32), level=0.5)
+    mesh = trimesh.Trimesh((vertices - 1) * PARTIAL_VOXEL + origin, faces)
+    mesh.fix_normals()
+    return mesh if mesh.is_watertight else None
+
+
+def _per_object(sample: SceneSample, close) -> Reconstruction:
+    frame = sample.frame
+    masks = _gt_masks(sample)
+    meshes, kept, sources = [], [], []
+    for index, mask in enumerate(masks):
+        closed = close(lift_mask(frame.depth, frame.intrinsics, mask))
+        if closed is not None:
+            meshes.append(closed)
+            kept.append(mask)
+            sources.append(index)
+    return Reconstruction(meshes, _stack(kept, frame), sources, estimate_table_plane(frame, masks))
+
+
+def partial_decomp(sample: SceneSample) -> Reconstruction:
+    """Per object: its observed points (ground-truth mask) as a closed voxel shell."""
+    return _per_object(sample, _voxel_shell)
+
+
+def partial_hull(sample: SceneSample) -> Reconstruction:
+    """Per object: the convex hull of its observed points (ground-truth mask)."""
+    return _per_object(sample, _hull)
+
+
+def hull_extrude(sample: SceneSample) -> Reconstruction:
+    """Per object: convex hull of its observed points and their drop onto the table plane."""
+    frame = sample.frame
+    masks = _gt_masks(sample)
+    plane = estimate_table_plane(frame, masks)
+    meshes, kept, sources = [], [], []
+    for index, mask in enumerate(masks):
+        points = lift_mask(frame.depth, frame.intrinsics, mask)
+        if plane is not None and len(points):
+            height = signed_distance(points, plane)
+            points = np.concatenate([points, points - height[:, None] * plane[None, :3]])
+        hull = _hull(points)
+        if hull is not None:
+            meshes.append(hull)
+            kept.append(mask)
+            sources.append(index)
+    return Reconstruction(meshes, _stack(kept, frame), sources, plane)
+
+
+def oracle(sample: SceneSample) -> Reconstruction:
+    """The ground-truth meshes themselves."""
+    masks = _gt_masks(sample)
+    meshes = [o.mesh_in_camera() for o in sample.ground_truth.objects]
+    return Reconstruction(meshes, masks, list(range(len(meshes))), estimate_table_plane(sample.frame, masks))
+
+
+def _stack(masks: list[np.ndarray], frame: RGBDFrame) -> np.ndarray:
+    return np.stack(masks) if masks else np.zeros((0, *frame.shape), dtype=bool)
+
+
+BASELINES = {"partial": partial_decomp, "partial_hull": partial_hull, "hull_extrude": hull_extrude, "oracle": oracle}
+LABELS = {
+    "partial": "PartialDecomp",
+    "partial_hull": "PartialHull",
+    "hull_extrude": "HullExtrude",
+    "oracle": "Oracle",
+    "pipeline": "SceneComplete",
+}

@@ -1,0 +1,245 @@
+"""``scenecomplete benchmark``: run methods on a benchmark set and score them.
+
+The default set is 20 generated YCB tabletop scenes from fixed seeds, written once as a BOP
+dataset under the user cache; any BOP or GraspNet-1B directory works the same way. Every method
+is scored with the same metrics on the same frames; results are written as per-scene JSON, an
+aggregate JSON, a Markdown report, plots and previews.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scenecomplete.benchmark.baselines import BASELINES, Reconstruction, estimate_table_plane
+from scenecomplete.datasets import open_dataset
+from scenecomplete.datasets.io import join_url
+from scenecomplete.evaluation import MetricsConfig, scene_metrics
+from scenecomplete.model import SceneSample
+
+DEFAULT_SET_VERSION = "v1"
+
+
+def default_set_root() -> Path:
+    base = Path(os.environ.get("SCENECOMPLETE_CACHE", Path.home() / ".cache" / "scenecomplete"))
+    return base / "benchmark" / f"default-{DEFAULT_SET_VERSION}"
+
+
+def ensure_default_set(root: Path | None = None, seeds: Sequence[int] | None = None) -> Path:
+    """Write the default benchmark set once; a marker written last says it is complete."""
+    from scenecomplete.benchmark.scenes import DEFAULT_SEEDS, write_benchmark_set
+
+    root = root or default_set_root()
+    marker = root / "COMPLETE.json"
+    if marker.exists():
+        return root
+    root.mkdir(parents=True, exist_ok=True)
+    summaries = write_benchmark_set(str(root), seeds=tuple(seeds or DEFAULT_SEEDS))
+    marker.write_text(json.dumps({"version": DEFAULT_SET_VERSION, "scenes": len(summaries)}))
+    return root
+
+
+def _sidecar(dataset_url: str, sample: SceneSample) -> dict[str, Any] | None:
+    """The generator's per-scene facts (exact table plane, categories), when the set has them."""
+    from scenecomplete.benchmark.scenes import BENCHMARK_SIDECAR
+
+    parts = sample.frame.scene_id.split("-")
+    if len(parts) != 3:
+        return None
+    path = join_url(dataset_url, parts[0], parts[1], BENCHMARK_SIDECAR)
+    try:
+        with open(path) as handle:
+            return json.load(handle)
+    except (OSError, ValueError):
+        return None
+
+
+def _category(name: str) -> str:
+    from scenecomplete.benchmark.ycb import ycb_category, ycb_object_names
+
+    return ycb_category(name) if name in ycb_object_names() else "other"
+
+
+class PipelineMethod:
+    """The pipeline as a benchmark method; also yields the seed-0-only scene for comparison."""
+
+    def __init__(self, out_dir: Path, profile: str, seeds: int, overrides: dict[str, Any] | None = None) -> None:
+        from scenecomplete.pipeline.config import load_pipeline_config
+        from scenecomplete.storage import ArtifactStore
+
+        self.config = load_pipeline_config(profile, seeds=seeds, overrides=overrides)
+        self.store = ArtifactStore(str(out_dir / "pipeline-store"))
+        self.last_timings: dict[str, float] = {}
+
+    def __call__(self, sample: SceneSample) -> dict[str, Reconstruction]:
+        from scenecomplete.pipeline.runner import reconstruct_frame
+
+        manifest = reconstruct_frame(sample.frame, self.config, self.store)
+        self.last_timings = {t.stage: t.seconds for t in manifest.timings}
+        plane = None
+        chosen, seed0, masks = [], [], []
+        for placed in manifest.objects:
+            masks.append(self.store.get_mask(placed.mask.mask))
+            chosen.append(self._placed(placed.hypotheses[0]))
+            first = min(placed.hypotheses, key=lambda h: h.provenance.seed or 0)
+            seed0.append(self._placed(first))
+        stack = np.stack(masks) if masks else np.zeros((0, *sample.frame.shape), dtype=bool)
+        out = {"pipeline": Reconstruction(chosen, stack, [None] * len(chosen), plane)}
+        if self.config.seeds > 1:
+            out["pipeline_seed0"] = Reconstruction(seed0, stack, [None] * len(seed0), plane)
+        return out
+
+    def _placed(self, hypothesis):
+        mesh = self.store.get_mesh(hypothesis.mesh)
+        mesh.apply_transform(hypothesis.pose.as_matrix())
+        return mesh
+
+
+def run_benchmark(
+    out_dir: Path,
+    *,
+    dataset_url: str | None = None,
+    layout: str | None = None,
+    methods: Sequence[str] = ("partial", "partial_hull", "hull_extrude", "oracle"),
+    profile: str = "classical",
+    seeds: int = 4,
+    limit: int | None = None,
+    metrics: MetricsConfig | None = None,
+    progress: Callable[[str], None] | None = None,
+    previews: int = 3,
+) -> dict[str, Any]:
+    """Score ``methods`` on every frame; write results under ``out_dir``; return the aggregate."""
+    from scenecomplete.benchmark import report
+
+    out_dir = Path(out_dir)
+    (out_dir / "scenes").mkdir(parents=True, exist_ok=True)
+    dataset_url = dataset_url or str(ensure_default_set())
+    reader = open_dataset(dataset_url, layout)
+    scene_ids = reader.scene_ids()[: limit or None]
+    metrics = metrics or MetricsConfig()
+    pipeline = PipelineMethod(out_dir, profile, seeds) if "pipeline" in methods else None
+    per_scene: list[dict[str, Any]] = []
+    for position, scene_id in enumerate(scene_ids):
+        if progress:
+            progress(scene_id)
+        sample = reader.read(scene_id)
+        record = score_scene(sample, dataset_url, methods, pipeline, metrics)
+        reconstructions = record.pop("_reconstructions")
+        per_scene.append(record)
+        (out_dir / "scenes" / f"{scene_id}.json").write_text(json.dumps(record, indent=1))
+        if position < previews:
+            report.write_preview(out_dir / "previews" / f"{scene_id}.png", sample, reconstructions)
+    summary = aggregate(per_scene, methods)
+    summary.update(
+        dataset=dataset_url,
+        scenes=len(per_scene),
+        profile=profile if pipeline else None,
+        seeds=seeds if pipeline else None,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    )
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    report.write_report(out_dir, summary, per_scene)
+    return summary
+
+
+def score_scene(
+    sample: SceneSample,
+    dataset_url: str,
+    methods: Sequence[str],
+    pipeline: PipelineMethod | None,
+    metrics: MetricsConfig,
+) -> dict[str, Any]:
+    gt = sample.ground_truth
+    if gt is None or not gt.objects:
+        raise ValueError(f"{sample.frame.scene_id}: the benchmark needs ground truth")
+    sidecar = _sidecar(dataset_url, sample) or {}
+    gt_meshes = [o.mesh_in_camera() for o in gt.objects]
+    gt_masks = np.stack([o.visible_mask for o in gt.objects])
+    if "table_plane_camera" in sidecar:
+        table = np.asarray(sidecar["table_plane_camera"], dtype=np.float64)
+    else:
+        table = gt.table_plane if gt.table_plane is not None else estimate_table_plane(sample.frame, gt_masks)
+    objects = [
+        {
+            "name": o.name,
+            "category": _category(o.name),
+            "visible_fraction": o.visible_fraction,
+        }
+        for o in gt.objects
+    ]
+    record: dict[str, Any] = {"scene_id": sample.frame.scene_id, "objects": objects, "methods": {}, "_reconstructions": {}}
+    reconstructions: dict[str, Reconstruction] = {}
+    seconds: dict[str, float] = {}
+    for method in methods:
+        started = time.perf_counter()
+        if method == "pipeline":
+            produced = pipeline(sample)
+            seconds["pipeline"] = time.perf_counter() - started
+            reconstructions.update(produced)
+            record["stage_seconds"] = pipeline.last_timings
+        else:
+            reconstructions[method] = BASELINES[method](sample)
+            seconds[method] = time.perf_counter() - started
+    for method, recon in reconstructions.items():
+        started = time.perf_counter()
+        result = scene_metrics(
+            gt_meshes, recon.meshes, table, gt_masks=gt_masks, recon_masks=recon.masks if len(recon.masks) else None,
+            config=metrics, rng=0,
+        )
+        result["metric_seconds"] = time.perf_counter() - started
+        result["method_seconds"] = seconds.get(method, seconds.get("pipeline", 0.0))
+        result["objects_reconstructed"] = len(recon.meshes)
+        record["methods"][method] = _jsonable(result)
+    record["_reconstructions"] = reconstructions
+    return record
+
+
+def aggregate(per_scene: list[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
+    names = sorted({m for record in per_scene for m in record["methods"]}, key=lambda m: list(methods).index(m.split("_seed0")[0]) if m.split("_seed0")[0] in methods else 99)
+    table: dict[str, dict[str, float]] = {}
+    categories: dict[str, dict[str, list[float]]] = {}
+    for method in names:
+        rows = [record["methods"][method] for record in per_scene if method in record["methods"]]
+        table[method] = {
+            key: float(np.nanmean([row[key] for row in rows])) if rows else float("nan")
+            for key in ("miou", "cd", "emd", "mmd_emd", "gc", "method_seconds", "metric_seconds")
+        }
+        table[method]["objects"] = int(sum(row["objects_reconstructed"] for row in rows))
+        per_category: dict[str, list[float]] = {}
+        for record in per_scene:
+            for pair in record["methods"].get(method, {}).get("per_object", []):
+                category = record["objects"][pair["gt_index"]]["category"]
+                per_category.setdefault(category, []).append(pair["iou"])
+            for index in record["methods"].get(method, {}).get("unmatched_gt", []):
+                per_category.setdefault(record["objects"][index]["category"], []).append(0.0)
+        categories[method] = per_category
+    ratios = {}
+    if "partial" in table:
+        base = table["partial"]
+        for method, row in table.items():
+            ratios[method] = {k: row[k] / base[k] if base[k] else float("nan") for k in ("miou", "cd", "gc")}
+    return {
+        "methods": table,
+        "ratios_vs_partial": ratios,
+        "category_iou": {m: {c: float(np.mean(v)) for c, v in cats.items()} for m, cats in categories.items()},
+        "category_counts": {m: {c: len(v) for c, v in cats.items()} for m, cats in categories.items()},
+    }
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value

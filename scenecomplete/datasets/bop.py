@@ -1,0 +1,668 @@
+"""The BOP format (Hodan et al., https://github.com/thodan/bop_toolkit), which covers YCB-Video.
+
+Layout under the dataset root::
+
+    models/obj_XXXXXX.ply            object models, millimetres
+    models/models_info.json          {obj_id: {diameter, min_x, ..., size_z, [name]}}, mm
+    <split>/<scene:06d>/             any split: test, train_pbr, val, ...
+        rgb/<im:06d>.png|jpg         8-bit colour
+        depth/<im:06d>.png           16-bit; depth units x depth_scale = millimetres
+        scene_camera.json            {im_id: {cam_K: 9 row-major, depth_scale, [table_plane]}}
+        scene_gt.json                {im_id: [{obj_id, cam_R_m2c: 9 row-major, cam_t_m2c: 3 mm}]}
+        scene_gt_info.json           {im_id: [{visib_fract, px_count_all, px_count_visib, ...}]}
+        mask/<im:06d>_<k:06d>.png    amodal silhouette of the k-th annotated object (optional)
+        mask_visib/<im:06d>_<k:06d>.png   its visible part (optional)
+
+Scene ids are ``{split}-{scene:06d}-{im:06d}``. Inside the library depth and translations are
+metres; model files stay in millimetres and carry ``mesh_unit_scale = 0.001``.
+
+``table_plane`` is this project's extension, not BOP's: ``[nx, ny, nz, d]`` with ``n . x + d = 0``
+in the camera frame, ``d`` in millimetres like every BOP length, normal pointing up. The
+benchmark generator knows the table exactly and the grasp metric needs it; BOP tools ignore the
+extra key.
+
+The module also writes this format (:func:`write_bop_models`, :func:`write_bop_frame`): the
+benchmark generator stores its renders as a BOP dataset, so one reader serves the synthetic
+benchmark and the real datasets alike.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import threading
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import fsspec
+import numpy as np
+
+from scenecomplete.datasets.base import DatasetReader
+from scenecomplete.datasets.io import (
+    build_frame,
+    check_image_size,
+    join_url,
+    list_children,
+    make_pose,
+    read_depth,
+    read_json,
+    read_label_image,
+    read_rgb,
+    write_bytes_atomic,
+)
+from scenecomplete.errors import InputError
+from scenecomplete.model import CameraIntrinsics, GroundTruth, GroundTruthObject, Pose, SceneSample
+from scenecomplete.validation import check_scene_id
+
+if TYPE_CHECKING:
+    import trimesh
+
+CAMERA_FILE = "scene_camera.json"
+GT_FILE = "scene_gt.json"
+GT_INFO_FILE = "scene_gt_info.json"
+MODELS_INFO_FILE = "models_info.json"
+AMODAL_MASK_FOLDER = "mask"
+VISIBLE_MASK_FOLDER = "mask_visib"
+
+MODEL_UNIT_SCALE = 0.001  # BOP models are in millimetres
+
+_SIX_DIGITS = re.compile(r"^\d{6}$")
+_RGB_FILE = re.compile(r"^(\d{6})\.(png|jpg|jpeg)$")
+_RGB_EXTENSIONS = ("png", "jpg", "jpeg")
+_JSON_CACHE_SIZE = 6  # the three scene files of the last two scenes: frames are read in order
+
+
+def _looks_like_split(fs: Any, path: str) -> bool:
+    """A split folder holds six-digit scene folders with a ``scene_camera.json``.
+
+    Only the first few scene folders are probed: every scene of a split has the file, and a
+    non-BOP folder with thousands of subfolders must not cost thousands of requests.
+    """
+    probed = 0
+    for name, is_dir in list_children(fs, path):
+        if is_dir and _SIX_DIGITS.match(name):
+            if fs.exists(f"{path}/{name}/{CAMERA_FILE}"):
+                return True
+            probed += 1
+            if probed >= 3:
+                return False
+    return False
+
+
+def _model_file_name(obj_id: int) -> str:
+    return f"obj_{obj_id:06d}.ply"
+
+
+def _mask_file_name(im_id: int, gt_index: int) -> str:
+    return f"{im_id:06d}_{gt_index:06d}.png"
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _numbers(value: Any, count: int, source: str, what: str) -> np.ndarray:
+    """``count`` finite numbers from a JSON list, or an InputError against ``source``."""
+    if not isinstance(value, list) or len(value) != count or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+    ):
+        raise InputError(source, f"{what} must be a list of {count} numbers, got {value!r}")
+    array = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(array)):
+        raise InputError(source, f"{what} contains NaN or infinity")
+    return array
+
+
+class BopReader(DatasetReader):
+    """Frames of a BOP dataset with poses, models, amodal and visible masks.
+
+    Args:
+        url: the dataset root (holds ``models/`` and the split folders).
+        splits: the split folder(s) to read, e.g. ``"test"`` or ``["test", "val"]``; every
+            folder that looks like a split when omitted.
+        models_folder: the folder of object models (``models``; some datasets also ship
+            ``models_eval`` or ``models_fine``).
+
+    The reader is safe to share between threads. It keeps the split list, the models listing,
+    ``models_info.json`` and the JSON files of the last scenes it read, so a reader opened
+    before frames were added to a scene does not see them: open a new one.
+    """
+
+    name = "bop"
+
+    def __init__(
+        self, url: str, splits: str | Sequence[str] | None = None, models_folder: str = "models"
+    ) -> None:
+        super().__init__(url)
+        if isinstance(splits, str):
+            splits = [splits]
+        self.splits = None if splits is None else tuple(check_scene_id(s, join_url(self.url, s)) for s in splits)
+        self.models_folder = check_scene_id(models_folder, join_url(self.url, models_folder))
+        self._lock = threading.Lock()
+        self._discovered_splits: tuple[str, ...] | None = None
+        self._model_files: set[str] | None = None
+        self._models_info: dict[str, Any] | None = None
+        self._json_cache: OrderedDict[str, Any] = OrderedDict()
+
+    def __reduce__(self):  # travels to another worker as its arguments, not its lock and caches
+        return (type(self), (self.url, self.splits, self.models_folder))
+
+    @classmethod
+    def detect(cls, url: str) -> bool:
+        """True when some folder of ``url`` holds scene folders with ``scene_camera.json``."""
+        try:
+            fs, root = fsspec.core.url_to_fs(str(url))
+            return any(is_dir and _looks_like_split(fs, f"{root}/{name}") for name, is_dir in list_children(fs, root))
+        except (OSError, ValueError):  # an unreachable or odd URL is simply not this layout
+            return False
+
+    # ----------------------------------------------------------------- listing
+    def split_names(self) -> tuple[str, ...]:
+        """The splits this reader reads: the requested ones, or every split-like folder."""
+        if self.splits is not None:
+            return self.splits
+        with self._lock:
+            if self._discovered_splits is None:
+                self._discovered_splits = tuple(
+                    check_scene_id(name, join_url(self.url, name))
+                    for name, is_dir in list_children(self.fs, self.root)
+                    if is_dir and _looks_like_split(self.fs, f"{self.root}/{name}")
+                )
+            return self._discovered_splits
+
+    def scene_ids(self) -> list[str]:
+        """Ids of every frame with an RGB image; lists folders, reads no file."""
+        ids = []
+        for split in self.split_names():
+            split_path = f"{self.root}/{split}"
+            if self.splits is not None and not self.fs.isdir(split_path):
+                raise InputError(join_url(self.url, split), "split folder does not exist")
+            for scene, is_dir in list_children(self.fs, split_path):
+                if not (is_dir and _SIX_DIGITS.match(scene)):
+                    continue
+                images = {
+                    match.group(1)
+                    for name, is_file_a_dir in list_children(self.fs, f"{split_path}/{scene}/rgb")
+                    if not is_file_a_dir and (match := _RGB_FILE.match(name))
+                }
+                ids.extend(f"{split}-{scene}-{image}" for image in images)
+        return sorted(ids)
+
+    # ----------------------------------------------------------------- reading
+    def read(self, scene_id: str) -> SceneSample:
+        """One frame with its annotation (``ground_truth`` is None where a scene has no
+        ``scene_gt.json``, as in the test splits published without ground truth)."""
+        check_scene_id(scene_id, self.url)
+        parts = scene_id.rsplit("-", 2)
+        if len(parts) != 3 or not (_SIX_DIGITS.match(parts[1]) and _SIX_DIGITS.match(parts[2])):
+            raise self._unknown(scene_id)
+        split, scene, image = parts
+        if split not in self.split_names():
+            raise self._unknown(scene_id)
+        scene_path = f"{self.root}/{split}/{scene}"
+        scene_url = join_url(self.url, split, scene)
+        rgb_url = None
+        for extension in _RGB_EXTENSIONS:
+            if self.fs.exists(f"{scene_path}/rgb/{image}.{extension}"):
+                rgb_url = join_url(scene_url, "rgb", f"{image}.{extension}")
+                break
+        if rgb_url is None:
+            raise self._unknown(scene_id)
+        im_id = int(image)
+
+        camera_url = join_url(scene_url, CAMERA_FILE)
+        K, depth_scale = self._camera(camera_url, im_id)
+        depth_url = join_url(scene_url, "depth", f"{image}.png")
+        rgb = read_rgb(rgb_url)
+        depth_m = read_depth(depth_url, depth_scale / 1000.0)
+        frame = build_frame(
+            scene_id, rgb, depth_m, K, rgb_url=rgb_url, depth_url=depth_url, camera_url=camera_url, source=rgb_url
+        )
+        ground_truth = self._ground_truth(scene_path, scene_url, im_id, rgb_url, frame.shape)
+        if ground_truth is not None:
+            ground_truth.table_plane = self._table_plane(camera_url, im_id)
+        return SceneSample(frame=frame, ground_truth=ground_truth, dataset=self.name)
+
+    def _camera(self, camera_url: str, im_id: int) -> tuple[np.ndarray, float]:
+        """``(3, 3)`` intrinsic matrix and the depth scale (depth units x scale = mm)."""
+        entry = self._entry(camera_url, im_id)
+        if not isinstance(entry, dict):
+            raise InputError(camera_url, f"image {im_id}: entry must be an object, got {entry!r}")
+        for key in ("cam_K", "depth_scale"):
+            if key not in entry:
+                raise InputError(camera_url, f"image {im_id}: missing {key!r}")
+        K = _numbers(entry["cam_K"], 9, camera_url, f"image {im_id}: cam_K").reshape(3, 3)
+        if K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise InputError(
+                camera_url, f"image {im_id}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}"
+            )
+        depth_scale = entry["depth_scale"]
+        if not isinstance(depth_scale, (int, float)) or isinstance(depth_scale, bool) or not (
+            math.isfinite(depth_scale) and depth_scale > 0
+        ):
+            raise InputError(camera_url, f"image {im_id}: depth_scale must be a positive number, got {depth_scale!r}")
+        return K, float(depth_scale)
+
+    def _table_plane(self, camera_url: str, im_id: int) -> np.ndarray | None:
+        """``(4,)`` table plane in metres from the entry's ``table_plane`` (mm), where present."""
+        value = self._entry(camera_url, im_id).get("table_plane")
+        if value is None:
+            return None
+        plane = _numbers(value, 4, camera_url, f"image {im_id}: table_plane")
+        norm = float(np.linalg.norm(plane[:3]))
+        if norm < 1e-9:
+            raise InputError(camera_url, f"image {im_id}: table_plane normal is zero")
+        return np.array([*(plane[:3] / norm), plane[3] / norm / 1000.0])
+
+    def _ground_truth(
+        self, scene_path: str, scene_url: str, im_id: int, rgb_url: str, shape: tuple[int, int]
+    ) -> GroundTruth | None:
+        gt_url = join_url(scene_url, GT_FILE)
+        if not self.fs.exists(f"{scene_path}/{GT_FILE}"):
+            return None
+        annotations = self._entry(gt_url, im_id)
+        if not isinstance(annotations, list):
+            raise InputError(gt_url, f"image {im_id}: expected a list of objects, got {type(annotations).__name__}")
+        info = None
+        info_url = join_url(scene_url, GT_INFO_FILE)
+        if self.fs.exists(f"{scene_path}/{GT_INFO_FILE}"):
+            info = self._entry(info_url, im_id)
+            if not isinstance(info, list) or len(info) != len(annotations):
+                count = len(info) if isinstance(info, list) else type(info).__name__
+                raise InputError(
+                    info_url,
+                    f"image {im_id}: expected a list of {len(annotations)} entries like {GT_FILE}, got {count}",
+                )
+        has_amodal = self.fs.isdir(f"{scene_path}/{AMODAL_MASK_FOLDER}")
+        has_visible = self.fs.isdir(f"{scene_path}/{VISIBLE_MASK_FOLDER}")
+
+        objects = []
+        for index, annotation in enumerate(annotations):
+            what = f"image {im_id}, object {index}"
+            if not isinstance(annotation, dict):
+                raise InputError(gt_url, f"{what}: entry must be an object, got {annotation!r}")
+            for key in ("obj_id", "cam_R_m2c", "cam_t_m2c"):
+                if key not in annotation:
+                    raise InputError(gt_url, f"{what}: missing {key!r}")
+            obj_id = annotation["obj_id"]
+            if not _is_int(obj_id) or obj_id < 0:
+                raise InputError(gt_url, f"{what}: obj_id must be a non-negative integer, got {obj_id!r}")
+            rotation = _numbers(annotation["cam_R_m2c"], 9, gt_url, f"{what}: cam_R_m2c")
+            translation_mm = _numbers(annotation["cam_t_m2c"], 3, gt_url, f"{what}: cam_t_m2c")
+            pose = make_pose(rotation, translation_mm / 1000.0, gt_url, what)
+            amodal = self._mask(scene_url, AMODAL_MASK_FOLDER, im_id, index, has_amodal, rgb_url, shape)
+            visible = self._mask(scene_url, VISIBLE_MASK_FOLDER, im_id, index, has_visible, rgb_url, shape)
+            fraction = None if info is None else self._visible_fraction(info[index], info_url, what)
+            if fraction is None and amodal is not None and visible is not None:
+                amodal_count = int(amodal.sum())
+                fraction = float(visible.sum()) / amodal_count if amodal_count else 0.0
+            objects.append(
+                GroundTruthObject(
+                    object_id=obj_id,
+                    instance_id=index,
+                    name=self._object_name(obj_id),
+                    pose=pose,
+                    mesh_source=self._model_url(obj_id),
+                    mesh_unit_scale=MODEL_UNIT_SCALE,
+                    visible_mask=visible,
+                    amodal_mask=amodal,
+                    visible_fraction=fraction,
+                )
+            )
+        return GroundTruth(objects=objects)
+
+    @staticmethod
+    def _visible_fraction(entry: Any, info_url: str, what: str) -> float | None:
+        if not isinstance(entry, dict):
+            raise InputError(info_url, f"{what}: entry must be an object, got {entry!r}")
+        value = entry.get("visib_fract")
+        if value is None:
+            return None
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0.0 <= value <= 1.0:
+            raise InputError(info_url, f"{what}: visib_fract must be a number in [0, 1], got {value!r}")
+        return float(value)
+
+    def _mask(
+        self,
+        scene_url: str,
+        folder: str,
+        im_id: int,
+        gt_index: int,
+        folder_exists: bool,
+        rgb_url: str,
+        shape: tuple[int, int],
+    ) -> np.ndarray | None:
+        """``(H, W)`` bool mask, or None where the scene has no such mask folder at all (a
+        folder that is there but lacks this object's file is a missing file)."""
+        if not folder_exists:
+            return None
+        url = join_url(scene_url, folder, _mask_file_name(im_id, gt_index))
+        mask = read_label_image(url)
+        check_image_size(mask, shape, url, rgb_url)
+        return mask > 0
+
+    # ----------------------------------------------------------------- models
+    def _model_url(self, obj_id: int) -> str:
+        """URL of the object's model; checked against one listing of the models folder, so a
+        missing model is reported at read time rather than when a metric first loads it."""
+        url = join_url(self.url, self.models_folder, _model_file_name(obj_id))
+        with self._lock:
+            if self._model_files is None:
+                self._model_files = {
+                    name for name, is_dir in list_children(self.fs, f"{self.root}/{self.models_folder}") if not is_dir
+                }
+            present = _model_file_name(obj_id) in self._model_files
+        if not present:
+            raise InputError(url, "object model does not exist")
+        return url
+
+    def _object_name(self, obj_id: int) -> str:
+        """``models_info.json``'s ``name`` where it has one (the generator writes it), else
+        ``obj_XXXXXX`` as BOP names its files."""
+        with self._lock:
+            if self._models_info is None:
+                info_path = f"{self.root}/{self.models_folder}/{MODELS_INFO_FILE}"
+                info_url = join_url(self.url, self.models_folder, MODELS_INFO_FILE)
+                info = read_json(info_url) if self.fs.exists(info_path) else {}
+                if not isinstance(info, dict):
+                    raise InputError(info_url, "expected a JSON object keyed by object id")
+                self._models_info = info
+            entry = self._models_info.get(str(obj_id))
+        if isinstance(entry, dict) and isinstance(entry.get("name"), str) and entry["name"]:
+            return entry["name"]
+        return f"obj_{obj_id:06d}"
+
+    # ----------------------------------------------------------------- scene JSON files
+    def _entry(self, url: str, im_id: int) -> Any:
+        """The entry of image ``im_id`` in one of a scene's JSON files."""
+        document = self._scene_json(url)
+        if str(im_id) not in document:
+            raise InputError(url, f"no entry for image {im_id}")
+        return document[str(im_id)]
+
+    def _scene_json(self, url: str) -> dict[str, Any]:
+        """A scene's JSON file, parsed once for the consecutive frames of that scene."""
+        with self._lock:
+            if url in self._json_cache:
+                self._json_cache.move_to_end(url)
+                return self._json_cache[url]
+        document = read_json(url)
+        if not isinstance(document, dict):
+            raise InputError(url, f"expected a JSON object keyed by image id, got {type(document).__name__}")
+        with self._lock:
+            self._json_cache[url] = document
+            while len(self._json_cache) > _JSON_CACHE_SIZE:
+                self._json_cache.popitem(last=False)
+        return document
+
+
+# =============================================================================================
+# Writing
+
+
+@dataclass
+class BopObjectRecord:
+    """One object instance in one frame, as :func:`write_bop_frame` stores it.
+
+    Attributes:
+        obj_id: the model's id (its file is ``models/obj_{obj_id:06d}.ply``); BOP counts from 1.
+        pose: object-to-camera, metres.
+        visible_mask: ``(H, W)`` bool, pixels where this object is the first surface; must lie
+            within ``amodal_mask``.
+        amodal_mask: ``(H, W)`` bool, the object's whole silhouette ignoring occluders.
+    """
+
+    obj_id: int
+    pose: Pose
+    visible_mask: np.ndarray
+    amodal_mask: np.ndarray
+
+
+def _encode_bop_json(document: dict[str, Any]) -> bytes:
+    """One entry per line, ids in numeric order (as bop_toolkit writes them): diffable, and a
+    reader can find an image's entry by eye."""
+
+    def order(key: str) -> tuple[int, int | str]:
+        return (0, int(key)) if key.isdigit() else (1, key)
+
+    lines = [
+        f"  {json.dumps(key)}: {json.dumps(document[key], allow_nan=False)}" for key in sorted(document, key=order)
+    ]
+    return ("{\n" + ",\n".join(lines) + "\n}\n").encode()
+
+
+def _read_json_object(url: str) -> dict[str, Any]:
+    """An existing JSON object to merge into, or an empty one where the file is not there yet."""
+    fs, path = fsspec.core.url_to_fs(url)
+    if not fs.exists(path):
+        return {}
+    document = read_json(url)
+    if not isinstance(document, dict):
+        raise InputError(url, f"expected a JSON object keyed by id, got {type(document).__name__}")
+    return document
+
+
+def _check_obj_id(obj_id: Any) -> int:
+    if not _is_int(obj_id) and not isinstance(obj_id, np.integer):
+        raise ValueError(f"obj_id must be an integer, got {obj_id!r}")
+    if not 0 <= int(obj_id) <= 999_999:
+        raise ValueError(f"obj_id must be in 0..999999 (six digits in the file name), got {obj_id}")
+    return int(obj_id)
+
+
+def _diameter(vertices: np.ndarray) -> float:
+    """The largest distance between two vertices (BOP's ``diameter``), same units as input."""
+    from scipy.spatial import ConvexHull, QhullError
+    from scipy.spatial.distance import cdist
+
+    points = np.asarray(vertices, dtype=np.float64)
+    try:
+        # The farthest pair is always among the hull's vertices, which are few.
+        points = points[ConvexHull(points).vertices]
+    except (QhullError, ValueError):  # flat or degenerate model: compare all vertices
+        pass
+    chunk = max(1, 2**22 // max(1, len(points)))  # bounds the distance block to ~32 MB
+    best = 0.0
+    for start in range(0, len(points), chunk):
+        best = max(best, float(cdist(points[start : start + chunk], points).max()))
+    return best
+
+
+def write_bop_models(root: str, models: dict[int, "trimesh.Trimesh"], names: dict[int, str] | None = None) -> None:
+    """Write object models and ``models_info.json`` under ``root/models/``.
+
+    Args:
+        root: the dataset root, a local path or fsspec URL.
+        models: object id -> mesh in its object frame, **metres**; stored as
+            ``obj_{id:06d}.ply`` in millimetres, as BOP expects.
+        names: optional object id -> human-readable name, stored as ``"name"`` in
+            ``models_info.json`` (read back by :class:`BopReader`); only ids in ``models`` are used.
+
+    ``models_info.json`` gets, per object, ``diameter`` and ``min_x/y/z``, ``size_x/y/z`` in
+    millimetres; entries of other objects already in the file are kept. Every file is written
+    whole or not at all (temporary file, then rename).
+    """
+    names = names or {}
+    info_url = join_url(root, "models", MODELS_INFO_FILE)
+    info = _read_json_object(info_url)
+    for obj_id, mesh in sorted(models.items()):
+        obj_id = _check_obj_id(obj_id)
+        if len(mesh.vertices) == 0 or len(mesh.faces) == 0:
+            raise ValueError(f"model of object {obj_id} has no triangles")
+        mesh_mm = mesh.copy()
+        mesh_mm.apply_scale(1000.0)
+        write_bytes_atomic(
+            join_url(root, "models", _model_file_name(obj_id)), mesh_mm.export(file_type="ply", encoding="binary")
+        )
+        lower, upper = np.asarray(mesh_mm.bounds, dtype=np.float64)
+        entry: dict[str, Any] = {"diameter": _diameter(mesh_mm.vertices)}
+        for axis, (low, high) in zip("xyz", zip(lower, upper)):
+            entry[f"min_{axis}"] = float(low)
+            entry[f"size_{axis}"] = float(high - low)
+        if obj_id in names:
+            entry["name"] = str(names[obj_id])
+        info[str(obj_id)] = entry
+    write_bytes_atomic(info_url, _encode_bop_json(info))
+
+
+def _bbox_xywh(mask: np.ndarray) -> list[int]:
+    """BOP box ``[x, y, w, h]`` of a mask; ``[-1, -1, -1, -1]`` when it is empty.
+
+    Width is ``x_max - x_min`` without ``+1``: that is bop_toolkit's ``calc_2d_bbox``, and
+    tools that read these files expect its numbers.
+    """
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        return [-1, -1, -1, -1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
+
+
+def encode_bop_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
+    """``(H, W)`` float metres -> uint16 BOP depth: ``round(depth_m * 1000 / depth_scale)``.
+
+    Non-finite or non-positive depth (no return) is stored as 0; depth beyond the 16-bit range
+    (65535 x depth_scale mm: 6.5 m at the default 0.1) is clipped to 65535.
+    """
+    depth = np.asarray(depth_m, dtype=np.float64)
+    valid = np.isfinite(depth) & (depth > 0)
+    units = np.where(valid, depth, 0.0) * (1000.0 / depth_scale)
+    return np.clip(np.rint(units), 0, 65535).astype(np.uint16)
+
+
+def write_bop_frame(
+    root: str,
+    split: str,
+    scene: int,
+    im_id: int,
+    rgb: np.ndarray,
+    depth_m: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    objects: list[BopObjectRecord],
+    depth_scale: float = 0.1,
+    *,
+    table_plane: np.ndarray | None = None,
+) -> None:
+    """Write one frame of a BOP scene and merge its entries into the scene's JSON files.
+
+    Args:
+        root: the dataset root, a local path or fsspec URL.
+        split: split folder name, e.g. ``"test"`` (becomes part of scene ids).
+        scene: scene number (folder ``{scene:06d}``).
+        im_id: image number within the scene (files ``{im_id:06d}.png``).
+        rgb: ``(H, W, 3)`` uint8 RGB.
+        depth_m: ``(H, W)`` depth in metres; 0, negative-free, NaN = no return.
+        intrinsics: the camera of both images (size ``W x H``).
+        objects: the annotated objects; the k-th becomes ``mask*/{im_id:06d}_{k:06d}.png``.
+        depth_scale: millimetres per stored depth unit (0.1: 0.1 mm steps, up to 6.5 m).
+        table_plane: optional ``(4,)`` plane ``n . x + d = 0`` in the camera frame, ``d`` in
+            metres, normal pointing up; stored (``d`` in mm) as ``table_plane`` in
+            ``scene_camera.json`` and read back as ``GroundTruth.table_plane``.
+
+    Writes ``rgb/``, ``depth/`` (``round(depth_m * 1000 / depth_scale)``, see
+    :func:`encode_bop_depth`), ``mask/`` and ``mask_visib/``, and this image's entries of
+    ``scene_camera.json``, ``scene_gt.json`` and ``scene_gt_info.json`` (``bbox_obj``,
+    ``bbox_visib``, ``px_count_all``, ``px_count_valid``, ``px_count_visib``, ``visib_fract``),
+    replacing any earlier entry of the same image.
+
+    Each file is replaced atomically, and the RGB image, which makes the frame visible to
+    :class:`BopReader`, is written last: a crash leaves no half-written JSON and no frame that
+    lists but lacks its annotation. The JSON files are read, updated and rewritten, so the
+    frames of one scene must be written by one writer at a time.
+    """
+    from scenecomplete.storage.codecs import encode_png
+
+    check_scene_id(split, join_url(root, split))
+    for label, number in (("scene", scene), ("im_id", im_id)):
+        if not (_is_int(number) or isinstance(number, np.integer)) or not 0 <= int(number) <= 999_999:
+            raise ValueError(f"{label} must be an integer in 0..999999, got {number!r}")
+    scene, im_id = int(scene), int(im_id)
+    rgb = np.asarray(rgb)
+    depth_m = np.asarray(depth_m)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    if depth_m.shape != rgb.shape[:2]:
+        raise ValueError(f"depth shape {depth_m.shape} does not match the RGB image's {rgb.shape[:2]}")
+    if np.any(depth_m < 0):
+        raise ValueError("depth has negative values")
+    if intrinsics.shape != depth_m.shape:
+        raise ValueError(
+            f"intrinsics are for a {intrinsics.width}x{intrinsics.height} image, got {rgb.shape[1]}x{rgb.shape[0]}"
+        )
+    if not (math.isfinite(depth_scale) and depth_scale > 0):
+        raise ValueError(f"depth_scale must be positive, got {depth_scale}")
+    if table_plane is not None:
+        table_plane = np.asarray(table_plane, dtype=np.float64).reshape(-1)
+        if table_plane.size != 4 or not np.all(np.isfinite(table_plane)) or np.linalg.norm(table_plane[:3]) < 1e-9:
+            raise ValueError(f"table_plane must be 4 finite numbers with a non-zero normal, got {table_plane}")
+    amodal_masks, visible_masks = [], []
+    for index, record in enumerate(objects):
+        _check_obj_id(record.obj_id)
+        amodal = np.asarray(record.amodal_mask).astype(bool)
+        visible = np.asarray(record.visible_mask).astype(bool)
+        for kind, mask in (("amodal", amodal), ("visible", visible)):
+            if mask.shape != depth_m.shape:
+                raise ValueError(
+                    f"object {index}: {kind} mask shape {mask.shape} does not match the image's {depth_m.shape}"
+                )
+        if np.any(visible & ~amodal):
+            raise ValueError(f"object {index}: visible mask has pixels outside its amodal mask")
+        amodal_masks.append(amodal)
+        visible_masks.append(visible)
+
+    scene_url = join_url(root, split, f"{scene:06d}")
+    image = f"{im_id:06d}"
+    depth_units = encode_bop_depth(depth_m, depth_scale)
+    write_bytes_atomic(join_url(scene_url, "depth", f"{image}.png"), encode_png(depth_units))
+    _remove_stale_masks(scene_url, im_id, len(objects))
+    for index, (amodal, visible) in enumerate(zip(amodal_masks, visible_masks)):
+        write_bytes_atomic(join_url(scene_url, AMODAL_MASK_FOLDER, _mask_file_name(im_id, index)), encode_png(amodal))
+        write_bytes_atomic(join_url(scene_url, VISIBLE_MASK_FOLDER, _mask_file_name(im_id, index)), encode_png(visible))
+
+    camera_entry: dict[str, Any] = {"cam_K": intrinsics.matrix.reshape(-1).tolist(), "depth_scale": float(depth_scale)}
+    if table_plane is not None:
+        normal = table_plane[:3] / np.linalg.norm(table_plane[:3])
+        offset_mm = table_plane[3] / np.linalg.norm(table_plane[:3]) * 1000.0
+        camera_entry["table_plane"] = [*normal.tolist(), float(offset_mm)]
+    gt_entries, info_entries = [], []
+    has_depth = depth_units > 0
+    for record, amodal, visible in zip(objects, amodal_masks, visible_masks):
+        matrix = record.pose.as_matrix()
+        gt_entries.append(
+            {
+                "cam_R_m2c": matrix[:3, :3].reshape(-1).tolist(),
+                "cam_t_m2c": (matrix[:3, 3] * 1000.0).tolist(),
+                "obj_id": int(record.obj_id),
+            }
+        )
+        count_all = int(amodal.sum())
+        count_visible = int(visible.sum())
+        info_entries.append(
+            {
+                "bbox_obj": _bbox_xywh(amodal),
+                "bbox_visib": _bbox_xywh(visible),
+                "px_count_all": count_all,
+                "px_count_valid": int((amodal & has_depth).sum()),
+                "px_count_visib": count_visible,
+                "visib_fract": count_visible / count_all if count_all else 0.0,
+            }
+        )
+    for file_name, entry in ((GT_INFO_FILE, info_entries), (GT_FILE, gt_entries), (CAMERA_FILE, camera_entry)):
+        url = join_url(scene_url, file_name)
+        document = _read_json_object(url)
+        document[str(im_id)] = entry
+        write_bytes_atomic(url, _encode_bop_json(document))
+    write_bytes_atomic(join_url(scene_url, "rgb", f"{image}.png"), encode_png(rgb))
+
+
+def _remove_stale_masks(scene_url: str, im_id: int, object_count: int) -> None:
+    """Rewriting a frame with fewer objects must not leave masks of objects that are gone."""
+    fs, scene_path = fsspec.core.url_to_fs(scene_url)
+    stale = re.compile(rf"^{im_id:06d}_(\d{{6}})\.png$")
+    for folder in (AMODAL_MASK_FOLDER, VISIBLE_MASK_FOLDER):
+        for name, is_dir in list_children(fs, f"{scene_path}/{folder}"):
+            match = stale.match(name)
+            if match and not is_dir and int(match.group(1)) >= object_count:
+                fs.rm_file(f"{scene_path}/{folder}/{name}")

@@ -1,0 +1,147 @@
+"""The upstream SceneComplete input layout: one folder per frame.
+
+A frame folder holds::
+
+    rgb.png      8-bit colour
+    depth.png    16-bit depth, millimetres (0 = no return)
+    cam_K.txt    3x3 intrinsic matrix, pixels, whitespace-separated
+
+The dataset URL is either one such folder (one scene, named after the folder) or a folder of
+such folders (one scene each). There is no ground truth in this layout.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+
+import fsspec
+
+from scenecomplete.datasets.base import DatasetReader
+from scenecomplete.datasets.io import (
+    build_frame,
+    join_url,
+    list_children,
+    read_depth,
+    read_matrix_text,
+    read_rgb,
+)
+from scenecomplete.errors import InputError
+from scenecomplete.model import SceneSample
+from scenecomplete.validation import check_scene_id
+
+RGB_FILE = "rgb.png"
+DEPTH_FILE = "depth.png"
+CAMERA_FILE = "cam_K.txt"
+FRAME_FILES = (RGB_FILE, DEPTH_FILE, CAMERA_FILE)
+
+METRES_PER_DEPTH_UNIT = 0.001  # depth.png is in millimetres
+
+_NOT_IN_SCENE_ID = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def sanitise_scene_id(folder_name: str, source: str) -> str:
+    """A valid scene id made from a folder name: odd characters become ``_``.
+
+    ``"my scene (1)"`` becomes ``"my_scene_1"``. A name with no letter or digit to keep (such as
+    ``"---"``) cannot name a scene and is an :class:`InputError` against ``source``.
+    """
+    candidate = _NOT_IN_SCENE_ID.sub("_", folder_name)
+    candidate = re.sub(r"\.{2,}", ".", candidate)  # '..' reads as a parent directory in a key
+    candidate = candidate.lstrip("._-").rstrip("_")[:200]
+    if not candidate:
+        raise InputError(
+            source,
+            f"folder name {folder_name!r} cannot be made into a scene id: it needs at least one "
+            "letter or digit",
+        )
+    return check_scene_id(candidate, source)
+
+
+def _is_frame_folder(names: set[str]) -> bool:
+    """A folder is a frame when it holds any of the frame files; a missing one is then an error
+    at read time, which names it, instead of the frame silently vanishing from the listing."""
+    return bool(names & set(FRAME_FILES))
+
+
+class UpstreamReader(DatasetReader):
+    """Frames in the upstream SceneComplete layout (see the module docstring).
+
+    Args:
+        url: a frame folder, or a folder whose immediate subfolders are frame folders.
+    """
+
+    name = "upstream"
+
+    def __init__(self, url: str) -> None:
+        super().__init__(url)
+        self._folders: dict[str, str] | None = None  # listed once, on first use
+        self._lock = threading.Lock()
+
+    def __reduce__(self):  # travels to another worker as its arguments, not its lock and caches
+        return (type(self), (self.url,))
+
+    @classmethod
+    def detect(cls, url: str) -> bool:
+        """True when all three frame files are in ``url`` or in one of its immediate subfolders."""
+        try:
+            fs, root = fsspec.core.url_to_fs(str(url))
+            required = set(FRAME_FILES)
+            children = list_children(fs, root)
+            if required <= {name for name, is_dir in children if not is_dir}:
+                return True
+            for name, is_dir in children:
+                if is_dir and required <= {n for n, d in list_children(fs, f"{root}/{name}") if not d}:
+                    return True
+        except (OSError, ValueError):  # an unreachable or odd URL is simply not this layout
+            return False
+        return False
+
+    def _scene_folders(self) -> dict[str, str]:
+        """Scene id -> frame folder URL; lists folders, reads no file."""
+        with self._lock:
+            if self._folders is None:
+                self._folders = self._list_scene_folders()
+            return self._folders
+
+    def _list_scene_folders(self) -> dict[str, str]:
+        children = list_children(self.fs, self.root)
+        if _is_frame_folder({name for name, is_dir in children if not is_dir}):
+            folder_name = self.root.rstrip("/").rsplit("/", 1)[-1]
+            return {sanitise_scene_id(folder_name, self.url): self.url}
+        folders: dict[str, str] = {}
+        for name, is_dir in children:
+            if not is_dir:
+                continue
+            if not _is_frame_folder({n for n, d in list_children(self.fs, f"{self.root}/{name}") if not d}):
+                continue
+            folder_url = join_url(self.url, name)
+            scene_id = sanitise_scene_id(name, folder_url)
+            if scene_id in folders:
+                raise InputError(
+                    folder_url,
+                    f"folder name gives scene id {scene_id!r}, the same as {folders[scene_id]}; "
+                    "rename one of them",
+                )
+            folders[scene_id] = folder_url
+        return folders
+
+    def scene_ids(self) -> list[str]:
+        return sorted(self._scene_folders())
+
+    def read(self, scene_id: str) -> SceneSample:
+        """The frame of ``scene_id``: RGB, depth in metres, intrinsics; no ground truth."""
+        check_scene_id(scene_id, self.url)
+        folder_url = self._scene_folders().get(scene_id)
+        if folder_url is None:
+            raise self._unknown(scene_id)
+        rgb_url = join_url(folder_url, RGB_FILE)
+        depth_url = join_url(folder_url, DEPTH_FILE)
+        camera_url = join_url(folder_url, CAMERA_FILE)
+        K = read_matrix_text(camera_url, (3, 3))
+        rgb = read_rgb(rgb_url)
+        depth_m = read_depth(depth_url, METRES_PER_DEPTH_UNIT)
+        frame = build_frame(
+            scene_id, rgb, depth_m, K, rgb_url=rgb_url, depth_url=depth_url, camera_url=camera_url, source=folder_url
+        )
+        return SceneSample(frame=frame, ground_truth=None, dataset=self.name)
