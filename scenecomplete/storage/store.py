@@ -36,8 +36,16 @@ ModelT = TypeVar("ModelT", bound=BaseModel)
 
 MANIFEST_NAME = "manifest.json"
 
-# Errors from the filesystem layer that say nothing about the data: worth a retry.
-_TRANSIENT = (OSError, TimeoutError, ConnectionError)
+# Errors from the filesystem layer that say nothing about the data: worth a retry. s3fs lets
+# botocore's connection errors through unwrapped, and they are not OSErrors.
+_TRANSIENT: tuple[type[BaseException], ...] = (OSError, TimeoutError, ConnectionError)
+try:
+    from botocore.exceptions import ConnectionError as _BotoConnectionError
+    from botocore.exceptions import HTTPClientError as _BotoHTTPClientError
+
+    _TRANSIENT += (_BotoConnectionError, _BotoHTTPClientError)
+except ImportError:  # pragma: no cover - botocore comes with s3fs
+    pass
 
 
 class ArtifactStore:
@@ -53,6 +61,9 @@ class ArtifactStore:
     def __init__(self, url: str, storage_options: dict[str, Any] | None = None) -> None:
         self.url = url.rstrip("/")
         self._storage_options = dict(storage_options or {})
+        if fsspec.core.split_protocol(self.url)[0] in ("s3", "s3a"):
+            # A cached listing would hide objects that other workers wrote after it was taken.
+            self._storage_options.setdefault("use_listings_cache", False)
         self.fs, root = fsspec.core.url_to_fs(self.url, **self._storage_options)
         self.root = root.rstrip("/")
         self._local = isinstance(self.fs, LocalFileSystem)
@@ -85,6 +96,7 @@ class ArtifactStore:
     def put_bytes(self, key: str, data: bytes, media_type: str | None = None) -> ArtifactRef:
         """Store ``data`` at ``key`` atomically and return a reference with its hash."""
         path = self.path(key)
+        media_type = media_type or codecs.media_type_for(key)  # refuse a non-open format before writing
         try:
             if self._local:
                 directory = os.path.dirname(path)
@@ -97,14 +109,11 @@ class ArtifactStore:
                 os.replace(temporary, path)
             else:
                 self.fs.pipe_file(path, data)
+        except PermissionError:
+            raise  # wrong credentials or permissions: not transient, retrying cannot help
         except _TRANSIENT as error:
             raise StorageError(f"cannot write {self.uri(key)}: {error}") from error
-        return ArtifactRef(
-            key=key,
-            sha256=sha256_bytes(data),
-            media_type=media_type or codecs.media_type_for(key),
-            size=len(data),
-        )
+        return ArtifactRef(key=key, sha256=sha256_bytes(data), media_type=media_type, size=len(data))
 
     def get_bytes(self, key_or_ref: str | ArtifactRef) -> bytes:
         """Read an artifact; with a reference, its hash is verified."""
@@ -131,6 +140,8 @@ class ArtifactStore:
             self.fs.rm_file(self.path(key))
         except FileNotFoundError:
             pass
+        except _TRANSIENT as error:
+            raise StorageError(f"cannot delete {self.uri(key)}: {error}") from error
 
     def list(self, prefix: str = "") -> list[str]:
         """Keys below ``prefix`` (recursive), sorted; temporary files are not listed."""
@@ -139,6 +150,8 @@ class ArtifactStore:
             found = self.fs.find(base)
         except FileNotFoundError:
             return []
+        except _TRANSIENT as error:
+            raise StorageError(f"cannot list {self.url}/{prefix}: {error}") from error
         keys = []
         for path in found:
             key = path[len(self.root) + 1 :] if path.startswith(self.root + "/") else path.lstrip("/")
