@@ -2,15 +2,7 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
-
-try:
-    import tests.support.s3server  # noqa: F401
-except ImportError:  # plain `pytest` (not `python -m pytest`) does not put the repo root on sys.path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from tests.support.s3server import reset_s3fs_listings, s3_bucket, s3_private_server, s3_server
 

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from botocore.exceptions import EndpointConnectionError
 
 from scenecomplete.errors import ArtifactNotFound, ConfigError, StorageError, TransientError
 from scenecomplete.model import ArtifactRef, SceneManifest, SceneStatus
