@@ -1,0 +1,585 @@
+"""Classical 6-DoF registration of a metric mesh to the object's partial point cloud.
+
+The partial cloud only covers the side of the object the camera saw. So the mesh is never
+matched as a whole: every refinement step aligns the observed points to the mesh surface that is
+**visible from the camera under the current pose** (ray-cast from the camera), and a result is
+judged by how many observed points lie on a camera-facing part of the mesh. The unseen back of
+the mesh can then neither pull the fit nor explain observed points.
+
+Pipeline (per hypothesis):
+
+1. Starts: the initial pose; the initial pose turned about the table normal through the mesh's
+   centre (objects on a table are mostly confused by a turn about the vertical); the initial pose
+   flipped 180 degrees about each principal axis of the mesh; and the best poses of a global
+   registration (FPFH features, RANSAC over feature correspondences).
+2. Each start is refined by point-to-plane ICP (Open3D, Tukey-robust) against the visible side,
+   with shrinking correspondence distances; the visible side is re-cast at every stage.
+3. The best refined pose wins by fitness, then RMSE, then closeness to the initial pose (so a
+   symmetric object keeps the pose it came with). A result with lower fitness than the initial
+   pose itself is never accepted: the initial pose is returned unchanged instead.
+
+RANSAC is implemented here over Open3D's FPFH features rather than with Open3D's own RANSAC,
+because that one draws from a process-global random generator (no per-call seed); here the
+sampler is a local ``numpy`` generator seeded from the config, so a rerun gives the same pose.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import ClassVar
+
+import cv2
+import numpy as np
+import open3d as o3d
+from pydantic import Field
+from scipy.spatial import cKDTree
+
+from scenecomplete.errors import SceneCompleteError
+from scenecomplete.geometry.render import MeshRaycaster
+from scenecomplete.model import CameraIntrinsics, Pose
+from scenecomplete.stages.contracts import GenerationInput, Registration
+from scenecomplete.stages.registry import BackendConfig
+
+_reg = o3d.pipelines.registration
+
+
+class RegistrationError(SceneCompleteError, RuntimeError):
+    """The partial cloud is too small or degenerate to register a mesh against."""
+
+
+class ClassicalRegisterConfig(BackendConfig):
+    """Visible-side ICP from several starts, with FPFH + RANSAC global starts."""
+
+    stage: ClassVar[str] = "register"
+    name: ClassVar[str] = "classical"
+    version: ClassVar[str] = "1"
+
+    voxel_size: float = Field(default=0.004, gt=0.0, description="Voxel size of the observed cloud and the visible-side samples for ICP, metres.")
+    inlier_distance: float = Field(default=0.005, gt=0.0, description="An observed point within this distance of a camera-facing mesh surface is an inlier (fitness, RMSE), metres.")
+    icp_distances: tuple[float, ...] = Field(default=(0.03, 0.012, 0.006), min_length=1, description="Correspondence distances of the ICP stages, coarse to fine, metres.")
+    visible_side_below: float = Field(default=0.015, gt=0.0, description="ICP stages with a correspondence distance at or below this match the camera-visible side of the mesh; coarser stages match the whole surface.")
+    point_to_plane_below: float = Field(default=0.01, gt=0.0, description="ICP stages with a correspondence distance at or below this use point-to-plane (precise near the optimum); coarser stages use point-to-point (wider basin).")
+    icp_iterations: int = Field(default=25, ge=1, description="ICP iterations per stage.")
+    table_turns: int = Field(default=4, ge=1, description="Starts spread evenly in angle about the table normal (1: only the initial pose).")
+    principal_flips: bool = Field(default=True, description="Add starts flipped 180 degrees about each principal axis of the mesh.")
+    global_starts: int = Field(default=2, ge=0, description="Best distinct RANSAC poses used as extra starts (0: no global registration).")
+    wider_below_fitness: float = Field(default=0.95, ge=0.0, le=1.0, description="The wider search (principal orientations, RANSAC) runs only when no refined local start reaches this merit (fitness less the free-space penalty).")
+    principal_orientations: bool = Field(default=True, description="In the wider search, try all 24 axis-aligned orientations of the mesh's principal frame.")
+    ransac_hypotheses: int = Field(default=3000, ge=10, description="RANSAC samples of 3 feature correspondences.")
+    feature_voxel_factor: float = Field(default=2.0, gt=0.0, description="FPFH is computed on clouds downsampled to this many ICP voxels.")
+    fitness_tie: float = Field(default=0.01, ge=0.0, description="Merit (fitness less the free-space penalty) differences up to this count as ties, decided by RMSE.")
+    free_space_weight: float = Field(default=1.0, ge=0.0, description="Merit lost per unit share of the mesh's visible surface lying in space the camera saw empty (needs the depth image).")
+    free_space_margin: float = Field(default=0.01, ge=0.0, description="A surface point this far in front of the measured depth is in seen-empty space, metres.")
+    rmse_tie: float = Field(default=0.0003, ge=0.0, description="RMSE differences up to this (metres) count as ties, decided by closeness to the initial pose.")
+    judge_spacing: float = Field(default=0.002, gt=0.0, description="Spacing of the visible-side samples that fitness and RMSE are measured against, metres.")
+    refine_best: int = Field(default=3, ge=1, description="Starts per search that go on to the fine ICP stages (best after the coarse stage; the initial one always among the local ones).")
+    coarse_points: int = Field(default=600, ge=10, description="Observed points used by the coarse ICP stage (a regular subset).")
+    max_points: int = Field(default=1500, ge=50, description="Observed points kept (after voxel downsampling) for ICP and scoring.")
+    seed: int = Field(default=0, description="Seed of the RANSAC sampler (a local generator; the process state is never touched).")
+
+    def build(self) -> "ClassicalRegistrar":
+        return ClassicalRegistrar(self)
+
+
+@dataclass(frozen=True)
+class _Scored:
+    camera_from_mesh: np.ndarray
+    fitness: float
+    rmse: float
+    start: str
+    free_space: float = 0.0  # share of the visible surface lying where the camera saw empty space
+    merit: float = 0.0  # fitness less the free-space penalty: what candidates are ranked by
+
+
+class ClassicalRegistrar:
+    """The ``register`` stage's classical backend (see the module docstring)."""
+
+    def __init__(self, config: ClassicalRegisterConfig) -> None:
+        self.config = config
+
+    def register(self, request: GenerationInput, mesh, initial: Pose) -> Registration:
+        """Pose of the metric mesh (object frame) in the camera frame."""
+        return register_mesh(
+            request.points,
+            mesh,
+            initial.as_matrix(),
+            request.context.frame.intrinsics,
+            request.context.table_plane,
+            self.config,
+            depth=request.context.frame.depth,
+        )
+
+
+def register_mesh(
+    points: np.ndarray,
+    mesh,
+    initial: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    table_plane: np.ndarray | None,
+    config: ClassicalRegisterConfig,
+    *,
+    depth: np.ndarray | None = None,
+) -> Registration:
+    """Register ``mesh`` (object frame, metres) to ``(N, 3)`` camera-frame ``points``.
+
+    Args:
+        points: the object's partial cloud, camera frame, metres.
+        mesh: closed trimesh in its object frame, metric.
+        initial: ``(4, 4)`` camera-from-object starting pose.
+        intrinsics: the camera that saw ``points`` (visibility is ray-cast through it).
+        table_plane: ``(4,)`` plane ``n . x + d = 0`` (normal up) or None.
+        config: parameters.
+        depth: optional ``(H, W)`` frame depth, metres, 0 where invalid. With it, a pose whose
+            visible surface lies where the camera saw empty space loses merit: the partial cloud
+            alone cannot tell apart poses that differ only in the unseen part.
+    """
+    observed = _prepare_points(points, config)
+    raycaster = MeshRaycaster(mesh)
+    initial = np.asarray(initial, dtype=np.float64)
+    seen_depth = None if depth is None else _conservative_depth(np.asarray(depth), intrinsics)
+    judge = _Judge(observed, raycaster, intrinsics, config, seen_depth)
+
+    kept_as_is = judge.score(initial, "initial (unrefined)")
+    samples, sample_normals = _surface_samples(mesh, config.voxel_size)
+    whole_surface = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(samples))
+    whole_surface.normals = o3d.utility.Vector3dVector(sample_normals)
+    whole_surface = whole_surface.voxel_down_sample(config.voxel_size)
+    coarse, fine = config.icp_distances[:1], config.icp_distances[1:]
+    # The coarse stage only has to find the basin: a sparser cloud does that as well, faster.
+    sparse = observed[:: max(1, int(np.ceil(len(observed) / config.coarse_points)))]
+
+    def search(starts: list[tuple[str, np.ndarray]], keep_first: bool) -> list[_Scored]:
+        """Coarse stage for every start, fine stages for the most promising few."""
+        rough = [
+            judge.score(_refine(sparse, raycaster, whole_surface, pose, intrinsics, coarse, config), name)
+            for name, pose in starts
+        ]
+        if keep_first:
+            # The initial start always goes on: a symmetric object has several equally good
+            # poses, and the one nearest the given pose should be among the finalists.
+            promising = [rough[0]] + sorted(rough[1:], key=lambda r: (-r.merit, r.rmse))[: config.refine_best - 1]
+        else:
+            promising = sorted(rough, key=lambda r: (-r.merit, r.rmse))[: config.refine_best]
+        if not fine:
+            return promising
+        return [
+            judge.score(_refine(observed, raycaster, whole_surface, r.camera_from_mesh, intrinsics, fine, config, centre=False), r.start)
+            for r in promising
+        ]
+
+    refined = search(_starts(initial, mesh, table_plane, config), keep_first=True)
+    # The wider search costs more than the local one; it runs only when no local start
+    # explains the observation.
+    if max(r.merit for r in refined) < config.wider_below_fitness:
+        wider = _principal_orientations(initial, mesh) if config.principal_orientations else []
+        if config.global_starts > 0:
+            wider += [(f"ransac{k}", pose) for k, pose in enumerate(_global_poses(observed, mesh, config))]
+        if wider:
+            refined += search(wider, keep_first=False)
+    # The unrefined initial pose competes too: when refinement gains nothing beyond the ties,
+    # the pose given is kept rather than one that drifted along a symmetry.
+    best = _choose(refined + [kept_as_is], initial, config)
+    if best.fitness < kept_as_is.fitness:
+        best = kept_as_is
+    return Registration(pose=Pose.from_matrix(_orthonormalise(best.camera_from_mesh)), fitness=best.fitness, rmse=best.rmse)
+
+
+def score_pose(
+    points: np.ndarray,
+    mesh,
+    camera_from_mesh: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    config: ClassicalRegisterConfig,
+) -> tuple[float, float]:
+    """``(fitness, rmse)`` of a pose, as :func:`register_mesh` judges its candidates.
+
+    Fitness is the share of the (voxel-downsampled) observed points within ``inlier_distance``
+    of the part of the mesh surface the camera sees under the pose; RMSE (metres) is over
+    those inliers.
+    """
+    judged = _Judge(_prepare_points(points, config), MeshRaycaster(mesh), intrinsics, config, None).score(
+        np.asarray(camera_from_mesh, dtype=np.float64), "given"
+    )
+    return judged.fitness, judged.rmse
+
+
+# ---------------------------------------------------------------------------- starts
+
+
+def _starts(
+    initial: np.ndarray, mesh, table_plane: np.ndarray | None, config: ClassicalRegisterConfig
+) -> list[tuple[str, np.ndarray]]:
+    """The local starts: the initial pose, turns about the table normal, principal-axis flips."""
+    centre, axes = _principal_frame(mesh)
+    centre_camera = initial[:3, :3] @ centre + initial[:3, 3]
+    starts = [("initial", initial)]
+    if table_plane is not None and config.table_turns > 1:
+        up = np.asarray(table_plane[:3], dtype=np.float64)
+        up = up / np.linalg.norm(up)
+        for k in range(1, config.table_turns):
+            turn = _rotation_about(up, 2 * np.pi * k / config.table_turns, centre_camera)
+            starts.append((f"turn{k}", turn @ initial))
+    if config.principal_flips:
+        for k, axis in enumerate(axes.T):
+            starts.append((f"flip{k}", initial @ _rotation_about(axis, np.pi, centre)))
+    return starts
+
+
+def _principal_orientations(initial: np.ndarray, mesh) -> list[tuple[str, np.ndarray]]:
+    """The wider starts: every rotation that maps the mesh's principal axes onto themselves
+    (the 24 rotations of a cube) except the identity and the half turns already in
+    :func:`_starts`. Together they try every face of the object's bounding box as the one
+    towards any direction, whatever the initial pose got wrong."""
+    centre, axes = _principal_frame(mesh)
+    found = []
+    for order in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            signed = np.zeros((3, 3))
+            signed[range(3), order] = signs
+            if np.linalg.det(signed) < 0 or np.allclose(np.abs(np.diag(signed)), 1.0):
+                continue  # a reflection, or the identity or a half turn about one axis
+            rotation = axes @ signed @ axes.T
+            transform = np.eye(4)
+            transform[:3, :3] = rotation
+            transform[:3, 3] = centre - rotation @ centre
+            found.append((f"orient{len(found)}", initial @ transform))
+    return found
+
+
+def _principal_frame(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted surface centre ``(3,)`` and principal axes (columns of a ``(3, 3)`` rotation)."""
+    centres = np.asarray(mesh.triangles_center, dtype=np.float64)
+    areas = np.asarray(mesh.area_faces, dtype=np.float64)
+    weights = areas / max(areas.sum(), 1e-18)
+    centre = weights @ centres
+    spread = (centres - centre).T @ ((centres - centre) * weights[:, None])
+    _, axes = np.linalg.eigh(spread)
+    if np.linalg.det(axes) < 0:
+        axes[:, 0] *= -1
+    return centre, axes
+
+
+def _rotation_about(axis: np.ndarray, angle: float, pivot: np.ndarray) -> np.ndarray:
+    """``(4, 4)`` rotation by ``angle`` radians about ``axis`` through ``pivot``."""
+    axis = axis / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rotation = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = pivot - rotation @ pivot
+    return transform
+
+
+# ---------------------------------------------------------------------------- refinement
+
+
+def _prepare_points(points: np.ndarray, config: ClassicalRegisterConfig) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if len(points) < 10:
+        raise RegistrationError(f"the partial cloud has {len(points)} valid points; at least 10 are needed")
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    reduced = np.asarray(cloud.voxel_down_sample(config.voxel_size).points)
+    if len(reduced) > config.max_points:
+        # A regular stride keeps the spatial spread and, unlike a random subset, is reproducible.
+        reduced = reduced[:: int(np.ceil(len(reduced) / config.max_points))]
+    if np.linalg.matrix_rank(reduced - reduced.mean(axis=0), tol=1e-6) < 2:
+        raise RegistrationError("the partial cloud is degenerate (all points on a line)")
+    return reduced
+
+
+def _visible_side(
+    raycaster: MeshRaycaster, camera_from_mesh: np.ndarray, intrinsics: CameraIntrinsics, spacing: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mesh-frame points and normals of the surface the camera sees under a pose.
+
+    The camera is coarsened so neighbouring rays land about ``spacing`` metres apart on the
+    object: enough samples for ICP, few enough to cost a millisecond.
+    """
+    centre = camera_from_mesh[:3, :3] @ raycaster.vertices.mean(axis=0) + camera_from_mesh[:3, 3]
+    depth = max(float(centre[2]), 1e-3)
+    factor = float(np.clip(depth / (spacing * intrinsics.fx), 0.05, 1.0))
+    camera = intrinsics.scaled(factor) if factor < 1.0 else intrinsics
+    view = raycaster.render(camera, camera_from_mesh)
+    v, u = np.nonzero(view.mask)
+    if len(v) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    z = view.depth[v, u].astype(np.float64)
+    points_camera = np.stack([(u - camera.cx) * z / camera.fx, (v - camera.cy) * z / camera.fy, z], axis=1)
+    rotation, translation = camera_from_mesh[:3, :3], camera_from_mesh[:3, 3]
+    points_mesh = (points_camera - translation) @ rotation
+    normals_mesh = view.normals[v, u].astype(np.float64) @ rotation
+    return points_mesh, normals_mesh
+
+
+def _refine(
+    observed: np.ndarray,
+    raycaster: MeshRaycaster,
+    whole_surface: o3d.geometry.PointCloud,
+    camera_from_mesh: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    distances: tuple[float, ...],
+    config: ClassicalRegisterConfig,
+    *,
+    centre: bool = True,
+) -> np.ndarray:
+    """ICP of the observed points onto the mesh, one stage per correspondence distance.
+
+    Coarse stages match against the whole surface (``whole_surface``, mesh frame, with
+    normals): far from the optimum the visible side of the current pose is the wrong part of the
+    mesh and would hold the fit there. Fine stages match against the visible side only. With
+    ``centre``, the start is first moved so its visible side is centred on the
+    observation: a start is meant to try an orientation, and a translation error beyond the
+    first ICP distance would waste it.
+    """
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(observed))
+    pose = camera_from_mesh.copy()
+    if centre:
+        points, _ = _visible_side(raycaster, pose, intrinsics, config.voxel_size)
+        if len(points):
+            seen_centre = pose[:3, :3] @ points.mean(axis=0) + pose[:3, 3]
+            pose[:3, 3] += observed.mean(axis=0) - seen_centre
+    for distance in distances:
+        if distance > config.visible_side_below:
+            target = whole_surface
+        else:
+            points, normals = _visible_side(raycaster, pose, intrinsics, config.voxel_size)
+            if len(points) < 10:
+                break  # the pose put the mesh out of view; the judge will score it as it is
+            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+            target.normals = o3d.utility.Vector3dVector(normals)
+        # ICP moves the source (observed, camera frame) onto the target (mesh frame), i.e. it
+        # estimates mesh_from_camera; the pose is its inverse.
+        for estimation in _estimations(distance, config):
+            result = _reg.registration_icp(
+                source,
+                target,
+                distance,
+                np.linalg.inv(pose),
+                estimation,
+                _reg.ICPConvergenceCriteria(relative_fitness=1e-5, relative_rmse=1e-5, max_iteration=config.icp_iterations),
+            )
+            moved = np.linalg.inv(result.transformation)
+            # Point-to-plane is singular when the matched surface is one or two planes (it can
+            # slide along them) and Open3D's solver then jumps far away; such a step is refused.
+            if result.fitness > 0 and _pose_distance(moved, pose) < 10 * distance / 0.1 + np.pi / 2:
+                pose = moved
+                break
+    return pose
+
+
+def _estimations(distance: float, config: ClassicalRegisterConfig) -> list:
+    """ICP estimators to try at one stage, preferred first (see ``point_to_plane_below``)."""
+    point_to_point = _reg.TransformationEstimationPointToPoint()
+    if distance > config.point_to_plane_below:
+        return [point_to_point]
+    return [_reg.TransformationEstimationPointToPlane(_reg.TukeyLoss(k=distance)), point_to_point]
+    return pose
+
+
+class _Judge:
+    """Fitness and RMSE of a pose: observed points explained by the mesh surface the camera sees.
+
+    The visible side is ray-cast densely (``judge_spacing`` apart); an observed point's distance
+    to it is the point-to-plane distance to its nearest visible sample, plus whatever in-plane
+    offset the sampling cannot account for. Self-occlusion, the mesh's back and thin parts are
+    then handled exactly, which a closest-point query on the whole mesh would not do.
+    """
+
+    def __init__(
+        self,
+        observed: np.ndarray,
+        raycaster: MeshRaycaster,
+        intrinsics: CameraIntrinsics,
+        config: ClassicalRegisterConfig,
+        seen_depth: np.ndarray | None = None,
+    ) -> None:
+        self.observed = observed
+        self.raycaster = raycaster
+        self.intrinsics = intrinsics
+        self.config = config
+        self.seen_depth = seen_depth
+
+    def score(self, camera_from_mesh: np.ndarray, start: str) -> _Scored:
+        spacing = self.config.judge_spacing
+        points, normals = _visible_side(self.raycaster, camera_from_mesh, self.intrinsics, spacing)
+        if len(points) == 0:
+            return _Scored(camera_from_mesh, 0.0, float("inf"), start, 1.0, -self.config.free_space_weight)
+        distance = self._distances(camera_from_mesh, points, normals)
+        inlier = distance <= self.config.inlier_distance
+        fitness = float(inlier.mean())
+        rmse = float(np.sqrt(np.mean(distance[inlier] ** 2))) if inlier.any() else float("inf")
+        free_space = self._free_space(camera_from_mesh, points)
+        merit = fitness - self.config.free_space_weight * free_space
+        return _Scored(camera_from_mesh, fitness, rmse, start, free_space, merit)
+
+    def _free_space(self, camera_from_mesh: np.ndarray, points: np.ndarray) -> float:
+        """Share of the visible samples that the camera saw past (0 without a depth image)."""
+        if self.seen_depth is None:
+            return 0.0
+        placed = points @ camera_from_mesh[:3, :3].T + camera_from_mesh[:3, 3]
+        k = self.intrinsics
+        z = np.maximum(placed[:, 2], 1e-6)
+        u = np.floor(k.fx * placed[:, 0] / z + k.cx + 0.5).astype(np.int64)
+        v = np.floor(k.fy * placed[:, 1] / z + k.cy + 0.5).astype(np.int64)
+        inside = (placed[:, 2] > 1e-6) & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+        seen = np.zeros(len(placed))
+        seen[inside] = self.seen_depth[v[inside], u[inside]]
+        known = seen > 0
+        if not known.any():
+            return 0.0
+        return float(np.mean(seen[known] > z[known] + self.config.free_space_margin))
+
+    def _distances(self, camera_from_mesh: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """``(N,)`` distance of each observed point to the visible samples' surface, metres."""
+        spacing = self.config.judge_spacing
+        rotation, translation = camera_from_mesh[:3, :3], camera_from_mesh[:3, 3]
+        in_mesh = (self.observed - translation) @ rotation
+        _, nearest = cKDTree(points).query(in_mesh)
+        offset = in_mesh - points[nearest]
+        along_normal = np.abs(np.einsum("ij,ij->i", offset, normals[nearest]))
+        in_plane = np.sqrt(np.maximum(0.0, np.einsum("ij,ij->i", offset, offset) - along_normal**2))
+        # A sample stands for the surface within about half a spacing around it.
+        return np.sqrt(along_normal**2 + np.maximum(0.0, in_plane - 0.5 * spacing) ** 2)
+
+
+def _conservative_depth(depth: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """``(H, W)`` float32: each pixel's nearest valid depth in its 3x3 neighbourhood (0: none).
+
+    Free-space tests use it so that a surface just beside a silhouette is not called empty
+    because the ray next to it reached the far background.
+    """
+    if depth.shape != intrinsics.shape:
+        raise ValueError(f"depth shape {depth.shape} does not match the camera {intrinsics.shape}")
+    valid = np.isfinite(depth) & (depth > 0)
+    far = np.where(valid, depth, np.inf).astype(np.float32)
+    nearest = cv2.erode(far, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    return np.where(valid & np.isfinite(nearest), nearest, 0.0).astype(np.float32)
+
+
+def _choose(scored: list[_Scored], initial: np.ndarray, config: ClassicalRegisterConfig) -> _Scored:
+    """Best by merit (fitness less the free-space penalty), then RMSE, then closeness to the
+    initial pose (ties per the config)."""
+    best_merit = max(s.merit for s in scored)
+    contenders = [s for s in scored if s.merit >= best_merit - config.fitness_tie]
+    best_rmse = min(s.rmse for s in contenders)
+    contenders = [s for s in contenders if s.rmse <= best_rmse + config.rmse_tie]
+    return min(contenders, key=lambda s: _pose_distance(s.camera_from_mesh, initial))
+
+
+def _pose_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Rotation angle (radians) plus translation (in units of 10 cm) between two poses."""
+    cosine = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
+    return float(np.arccos(np.clip(cosine, -1.0, 1.0)) + np.linalg.norm(a[:3, 3] - b[:3, 3]) / 0.1)
+
+
+def _orthonormalise(transform: np.ndarray) -> np.ndarray:
+    """Snap the rotation block to the nearest rotation (ICP output drifts in float precision)."""
+    u, _, vt = np.linalg.svd(transform[:3, :3])
+    rotation = u @ vt
+    if np.linalg.det(rotation) < 0:
+        u[:, -1] *= -1
+        rotation = u @ vt
+    fixed = transform.copy()
+    fixed[:3, :3] = rotation
+    fixed[3] = [0.0, 0.0, 0.0, 1.0]
+    return fixed
+
+
+# ---------------------------------------------------------------------------- global registration
+
+
+def _global_poses(observed: np.ndarray, mesh, config: ClassicalRegisterConfig) -> list[np.ndarray]:
+    """The best distinct camera-from-mesh poses of RANSAC over FPFH correspondences."""
+    voxel = config.voxel_size * config.feature_voxel_factor
+    observed_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(observed)).voxel_down_sample(voxel)
+    # Mesh samples on a fixed barycentric sequence (trimesh's samplers draw from numpy's global
+    # generator, which a library must not touch or depend on).
+    samples, sample_normals = _surface_samples(mesh, voxel / 2)
+    mesh_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(samples))
+    mesh_cloud.normals = o3d.utility.Vector3dVector(sample_normals)
+    mesh_cloud = mesh_cloud.voxel_down_sample(voxel)
+    mesh_cloud.normalize_normals()  # voxel averaging shortens them
+    if len(observed_cloud.points) < 6 or len(mesh_cloud.points) < 6:
+        return []
+    # FPFH depends on the normals' signs: outward face normals on the mesh, and towards the
+    # camera on the observation (the outside of a seen surface faces the camera).
+    observed_cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
+    observed_cloud.orient_normals_towards_camera_location(np.zeros(3))
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
+    observed_features = np.asarray(_reg.compute_fpfh_feature(observed_cloud, search).data).T
+    mesh_features = np.asarray(_reg.compute_fpfh_feature(mesh_cloud, search).data).T
+    observed_points = np.asarray(observed_cloud.points)
+    mesh_points = np.asarray(mesh_cloud.points)
+
+    # Correspondences: each observed feature's nearest mesh feature, kept when mutual.
+    _, to_mesh = cKDTree(mesh_features).query(observed_features)
+    _, to_observed = cKDTree(observed_features).query(mesh_features)
+    mutual = to_observed[to_mesh] == np.arange(len(observed_points))
+    source = mesh_points[to_mesh]
+    target = observed_points
+    if mutual.sum() >= 10:
+        source, target = source[mutual], target[mutual]
+    if len(source) < 3:
+        return []
+
+    rng = np.random.default_rng(config.seed)
+    picks = rng.integers(0, len(source), size=(config.ransac_hypotheses, 3))
+    picks = picks[(picks[:, 0] != picks[:, 1]) & (picks[:, 1] != picks[:, 2]) & (picks[:, 0] != picks[:, 2])]
+    # Edge-length check (as Open3D's checker): a rigid motion keeps the triangle's side lengths.
+    src_tri, tgt_tri = source[picks], target[picks]
+    src_edges = np.linalg.norm(src_tri - np.roll(src_tri, 1, axis=1), axis=2)
+    tgt_edges = np.linalg.norm(tgt_tri - np.roll(tgt_tri, 1, axis=1), axis=2)
+    similar = np.all(np.minimum(src_edges, tgt_edges) >= 0.9 * np.maximum(src_edges, tgt_edges), axis=1)
+    similar &= np.all(src_edges > voxel, axis=1)
+    if not similar.any():
+        return []
+    rotations, translations = _kabsch(src_tri[similar], tgt_tri[similar])
+    moved = np.einsum("bij,nj->bni", rotations, source) + translations[:, None, :]
+    inliers = (np.linalg.norm(moved - target[None], axis=2) < 1.5 * voxel).sum(axis=1)
+
+    poses: list[np.ndarray] = []
+    for index in np.argsort(-inliers):
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = rotations[index], translations[index]
+        if all(_pose_distance(pose, other) > 0.3 for other in poses):
+            poses.append(pose)
+        if len(poses) == config.global_starts:
+            break
+    return poses
+
+
+def _kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched least-squares rigid fits: ``(B, 3, 3)`` rotations and ``(B, 3)`` translations
+    taking each ``(B, n, 3)`` source triangle onto its target."""
+    source_centre = source.mean(axis=1, keepdims=True)
+    target_centre = target.mean(axis=1, keepdims=True)
+    covariance = np.einsum("bni,bnj->bij", source - source_centre, target - target_centre)
+    u, _, vt = np.linalg.svd(covariance)
+    sign = np.sign(np.linalg.det(np.einsum("bij,bjk->bik", vt.transpose(0, 2, 1), u.transpose(0, 2, 1))))
+    correction = np.tile(np.eye(3), (len(source), 1, 1))
+    correction[:, 2, 2] = sign
+    rotations = np.einsum("bij,bjk,bkl->bil", vt.transpose(0, 2, 1), correction, u.transpose(0, 2, 1))
+    translations = target_centre[:, 0] - np.einsum("bij,bj->bi", rotations, source_centre[:, 0])
+    return rotations, translations
+
+
+def _surface_samples(mesh, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(M, 3)`` points about ``spacing`` apart on the surface and their ``(M, 3)`` face normals."""
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces)
+    corners = vertices[faces]
+    areas = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    per_face = np.maximum(1, np.round(areas / spacing**2)).astype(int)
+    # Barycentric points of a fixed low-discrepancy sequence per face.
+    total = int(per_face.sum())
+    face_index = np.repeat(np.arange(len(faces)), per_face)
+    offset = np.arange(total) - np.repeat(np.cumsum(per_face) - per_face, per_face)
+    a = (offset * 0.7548776662466927 + 0.5) % 1.0
+    b = (offset * 0.5698402909980532 + 0.5) % 1.0
+    flip = a + b > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    tri = corners[face_index]
+    points = tri[:, 0] + a[:, None] * (tri[:, 1] - tri[:, 0]) + b[:, None] * (tri[:, 2] - tri[:, 0])
+    return points, np.asarray(mesh.face_normals, dtype=np.float64)[face_index]

@@ -1,0 +1,283 @@
+"""Classical scale estimation: the paper's dense-correspondence method with a hand-made descriptor.
+
+The paper renders the generated mesh from the generator's default view, matches dense DINO
+descriptors between the object's crop and the render, lifts the matches to 3D (frame depth on
+one side, rendered depth on the other) and takes the ratio of the two point sets' mean distances
+to their centroids (:func:`~scenecomplete.stages.shared.scale_from_correspondences`).
+
+Here the descriptor is built from what survives the gap between a real photograph and a flat
+render of an untextured mesh:
+
+- **position in the silhouette**: pixel offset from the silhouette's centroid divided by the
+  silhouette's size (``sqrt(area)``). The observation uses the amodal mask, because the render
+  shows the whole object, occluded parts included; only visible pixels with depth are matched.
+- **surface orientation**: the camera-frame normal computed from a depth map by the same
+  operator on both sides (frame depth, rendered depth), so sensor-noise smoothing treats both
+  alike. The render is made at the pixel scale of the observation first (its intrinsics are
+  zoomed so the two silhouettes have the same size), which makes that operator comparable.
+- **colour** (only when the mesh carries colours): CIE-Lab chroma ``(a*, b*)``, which a grey
+  shading change leaves almost unchanged.
+
+Matches are mutual nearest neighbours in the weighted descriptor space below a distance bound.
+Keypoint descriptors (SIFT, ORB) were tried and rejected: on a flat-coloured render there are
+almost no keypoints to match (see the backend's report).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import ClassVar
+
+import cv2
+import numpy as np
+from pydantic import Field
+from scipy.spatial import cKDTree
+
+from scenecomplete.errors import SceneCompleteError
+from scenecomplete.geometry.render import render_mesh
+from scenecomplete.model import CameraIntrinsics
+from scenecomplete.stages.contracts import GeneratedShape, GenerationInput
+from scenecomplete.stages.registry import BackendConfig
+from scenecomplete.stages.shared import lift_pixels, scale_from_correspondences
+
+log = logging.getLogger(__name__)
+
+
+class ScaleEstimationError(SceneCompleteError, RuntimeError):
+    """The observation and the render could not be matched well enough to fix a scale."""
+
+
+class ClassicalScaleConfig(BackendConfig):
+    """Dense classical-descriptor matching between the object's crop and the mesh render."""
+
+    stage: ClassVar[str] = "scale"
+    name: ClassVar[str] = "classical"
+    version: ClassVar[str] = "1"
+
+    max_samples: int = Field(default=3000, ge=50, description="Pixels sampled per image for matching (grid subsampling).")
+    position_weight: float = Field(default=1.0, ge=0.0, description="Weight of the position-in-silhouette feature (unit: silhouette size).")
+    normal_weight: float = Field(default=0.3, ge=0.0, description="Weight of the surface-normal feature (unit: chord between unit normals).")
+    colour_weight: float = Field(default=0.15, ge=0.0, description="Weight of the Lab chroma feature (unit: 100 Lab units); used only when the mesh has colours.")
+    normal_window: float = Field(default=0.04, gt=0.0, description="Depth-smoothing window for normals, as a fraction of the silhouette size.")
+    max_descriptor_distance: float = Field(default=0.25, gt=0.0, description="Mutual matches farther apart than this in descriptor space are dropped.")
+    edge_erosion: int = Field(default=2, ge=0, description="Pixels peeled off the mask edges before sampling (mixed depth at silhouettes).")
+    min_matches: int = Field(default=30, ge=3, description="Fewer matches than this is a failed estimate.")
+    trim: float = Field(default=0.1, ge=0.0, lt=0.5, description="Fraction of extreme correspondences dropped by the scale estimate.")
+    max_zoom: float = Field(default=8.0, gt=1.0, description="Largest factor the render's intrinsics may be zoomed by to match the observation's pixel scale.")
+    trust_metric: bool = Field(default=False, description="Return 1.0 for shapes the generator marks metric without estimating (skips render and matching).")
+
+    def build(self) -> "ClassicalScaler":
+        return ClassicalScaler(self)
+
+
+@dataclass(frozen=True)
+class ScaleEstimate:
+    """One scale estimate and how it came about.
+
+    Attributes:
+        scale: factor taking the generated mesh to metres.
+        matches: number of correspondences used (0 when none were computed).
+        reason: why the value is what it is, in words (recorded with the result).
+        estimated: False when the value was not measured (a metric shape passed through).
+    """
+
+    scale: float
+    matches: int
+    reason: str
+    estimated: bool
+
+
+class ClassicalScaler:
+    """The ``scale`` stage's classical backend (see the module docstring)."""
+
+    def __init__(self, config: ClassicalScaleConfig) -> None:
+        self.config = config
+
+    def scale(self, request: GenerationInput, shape: GeneratedShape) -> float:
+        """Factor that takes the generated mesh to metres (≈1 for a metric generator)."""
+        estimate = self.estimate(request, shape)
+        log.info("object %d: scale %.4f (%s)", request.object_index, estimate.scale, estimate.reason)
+        return estimate.scale
+
+    def estimate(self, request: GenerationInput, shape: GeneratedShape) -> ScaleEstimate:
+        """The estimate with its match count and reason.
+
+        A metric shape whose matching fails keeps scale 1.0 (it needs none) and says why; a
+        non-metric shape whose matching fails raises :class:`ScaleEstimationError`, because any
+        number returned then would be a guess.
+        """
+        if shape.metric and self.config.trust_metric:
+            return ScaleEstimate(1.0, 0, "metric shape passed through (trust_metric)", estimated=False)
+        try:
+            observed, generated = match_observation_to_render(request, shape, self.config)
+            if len(observed) < self.config.min_matches:
+                raise ScaleEstimationError(
+                    f"object {request.object_index}: only {len(observed)} descriptor matches between the "
+                    f"observation and the render (need {self.config.min_matches})"
+                )
+            value = scale_from_correspondences(observed, generated, trim=self.config.trim)
+        except (ScaleEstimationError, ValueError) as error:
+            if shape.metric:
+                reason = f"metric shape kept at scale 1.0: estimate failed ({error})"
+                log.warning("object %d: %s", request.object_index, reason)
+                return ScaleEstimate(1.0, 0, reason, estimated=False)
+            if isinstance(error, ScaleEstimationError):
+                raise
+            raise ScaleEstimationError(f"object {request.object_index}: scale estimate failed: {error}") from error
+        return ScaleEstimate(value, len(observed), f"{len(observed)} dense classical-descriptor matches", estimated=True)
+
+
+# ---------------------------------------------------------------------------- matching
+
+
+@dataclass(frozen=True, eq=False)
+class _View:
+    """Per-pixel descriptors of one image's samples, and where those pixels lift to in 3D."""
+
+    pixels: np.ndarray  # (N, 2) full-image (u, v) of the samples
+    descriptors: np.ndarray  # (N, D) weighted features
+    depth: np.ndarray  # (H, W) depth used for lifting
+    intrinsics: CameraIntrinsics
+
+
+def match_observation_to_render(
+    request: GenerationInput, shape: GeneratedShape, config: ClassicalScaleConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Matched 3D points: ``(M, 3)`` observed (camera frame) and ``(M, 3)`` generated (mesh frame).
+
+    Raises :class:`ScaleEstimationError` when either side has nothing to match.
+    """
+    frame = request.context.frame
+    visible = request.visible_mask.astype(bool)
+    amodal = request.amodal.mask.astype(bool) | visible
+    samples = _erode(visible, config.edge_erosion) & frame.valid_depth
+    if samples.sum() < config.min_matches:
+        samples = visible & frame.valid_depth  # a thin object: keep its edge pixels rather than none
+    if samples.sum() < 3:
+        raise ScaleEstimationError(f"object {request.object_index}: no visible pixels with valid depth")
+
+    camera_from_mesh = shape.view_pose.as_matrix()
+    rendered = render_mesh(shape.mesh, shape.view_intrinsics, camera_from_mesh)
+    if rendered.mask.sum() < 3:
+        raise ScaleEstimationError(f"object {request.object_index}: the mesh is not visible from its default view")
+    # Zoom the render so the object covers as many pixels as in the observation: then one
+    # pixel-sized depth operator means the same thing on both sides.
+    zoom = float(np.sqrt(amodal.sum() / rendered.mask.sum()))
+    zoom = float(np.clip(zoom, 1.0 / config.max_zoom, config.max_zoom))
+    render_intrinsics = shape.view_intrinsics
+    if abs(zoom - 1.0) > 0.05:
+        render_intrinsics = shape.view_intrinsics.scaled(zoom)
+        rendered = render_mesh(shape.mesh, render_intrinsics, camera_from_mesh)
+        if rendered.mask.sum() < 3:
+            raise ScaleEstimationError(f"object {request.object_index}: the zoomed render is empty")
+
+    has_colour = rendered.has_colour[0] and config.colour_weight > 0
+    observed = _describe(
+        frame.rgb, frame.depth.astype(np.float64), frame.intrinsics, samples, amodal, has_colour, config
+    )
+    render_samples = _erode(rendered.mask, config.edge_erosion)
+    if render_samples.sum() < config.min_matches:
+        render_samples = rendered.mask
+    generated = _describe(
+        rendered.rgb, rendered.depth.astype(np.float64), render_intrinsics, render_samples, rendered.mask, has_colour, config
+    )
+
+    obs_index, gen_index = _mutual_nearest(observed.descriptors, generated.descriptors, config.max_descriptor_distance)
+    observed_points, obs_valid = lift_pixels(observed.pixels[obs_index], observed.depth, observed.intrinsics)
+    generated_points, gen_valid = lift_pixels(generated.pixels[gen_index], generated.depth, generated.intrinsics)
+    both = obs_valid & gen_valid
+    # lift_pixels returns only the valid rows; re-align the two sides on the pairs valid in both.
+    observed_points = observed_points[both[obs_valid]]
+    generated_points = generated_points[both[gen_valid]]
+    mesh_from_camera = np.linalg.inv(camera_from_mesh)
+    generated_points = generated_points @ mesh_from_camera[:3, :3].T + mesh_from_camera[:3, 3]
+    return observed_points, generated_points
+
+
+def _describe(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    samples: np.ndarray,
+    silhouette: np.ndarray,
+    use_colour: bool,
+    config: ClassicalScaleConfig,
+) -> _View:
+    """Descriptors of the sampled pixels of one image (see the module docstring)."""
+    ys, xs = np.nonzero(silhouette)
+    centre = np.array([xs.mean(), ys.mean()])
+    size = float(np.sqrt(len(xs)))
+
+    # Work in a crop around the silhouette: filters cost what the object covers.
+    margin = int(np.ceil(0.1 * size)) + 3
+    x0, y0 = max(0, xs.min() - margin), max(0, ys.min() - margin)
+    x1, y1 = min(depth.shape[1], xs.max() + margin + 1), min(depth.shape[0], ys.max() + margin + 1)
+    crop_samples = samples[y0:y1, x0:x1]
+    sv, su = np.nonzero(crop_samples)
+    stride = max(1, int(np.ceil(np.sqrt(len(sv) / config.max_samples))))
+    keep = (sv % stride == 0) & (su % stride == 0)
+    sv, su = sv[keep], su[keep]
+    pixels = np.stack([su + x0, sv + y0], axis=1).astype(np.float64)
+
+    features = [config.position_weight * (pixels - centre) / size]
+    if config.normal_weight > 0:
+        normals = _normals_from_depth(
+            depth[y0:y1, x0:x1], crop_samples | silhouette[y0:y1, x0:x1] & (depth[y0:y1, x0:x1] > 0),
+            intrinsics, (x0, y0), max(1, int(round(config.normal_window * size))),
+        )
+        features.append(config.normal_weight * normals[sv, su])
+    if use_colour:
+        lab = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2LAB).astype(np.float64)
+        # OpenCV's 8-bit Lab stores a*, b* offset by 128; chroma in units of 100 Lab units.
+        chroma = (lab[sv, su, 1:] - 128.0) / 100.0
+        features.append(config.colour_weight * chroma)
+    return _View(pixels=pixels, descriptors=np.concatenate(features, axis=1), depth=depth, intrinsics=intrinsics)
+
+
+def _normals_from_depth(
+    depth: np.ndarray, valid: np.ndarray, intrinsics: CameraIntrinsics, offset: tuple[int, int], window: int
+) -> np.ndarray:
+    """``(h, w, 3)`` camera-facing unit normals of a depth crop, smoothed over ``window`` pixels.
+
+    The depth is averaged over the valid pixels only (a normalised box filter), so the object's
+    edge does not blend with the background; the normal is the cross product of the lifted
+    surface's derivatives along u and v.
+    """
+    weight = valid.astype(np.float64)
+    size = (2 * window + 1, 2 * window + 1)
+    smooth = cv2.boxFilter(depth * weight, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    count = cv2.boxFilter(weight, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    z = np.where(count > 0, smooth / np.maximum(count, 1e-9), 0.0)
+    v, u = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
+    x = (u + offset[0] - intrinsics.cx) * z / intrinsics.fx
+    y = (v + offset[1] - intrinsics.cy) * z / intrinsics.fy
+    points = np.stack([x, y, z], axis=-1)
+    step = max(1, window // 2)
+    du = np.zeros_like(points)
+    dv = np.zeros_like(points)
+    du[:, step:-step] = points[:, 2 * step :] - points[:, : -2 * step]
+    dv[step:-step] = points[2 * step :] - points[: -2 * step]
+    normal = np.cross(du, dv)
+    norm = np.linalg.norm(normal, axis=-1, keepdims=True)
+    normal = np.where(norm > 0, normal / np.maximum(norm, 1e-12), 0.0)
+    # Face the camera (negative z in the OpenCV frame).
+    normal[normal[..., 2] > 0] *= -1
+    return normal
+
+
+def _mutual_nearest(a: np.ndarray, b: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs ``(i, j)`` with ``b[j]`` nearest to ``a[i]`` and ``a[i]`` nearest to ``b[j]``."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    distance_ab, nearest_ab = cKDTree(b).query(a)
+    _, nearest_ba = cKDTree(a).query(b)
+    mutual = (nearest_ba[nearest_ab] == np.arange(len(a))) & (distance_ab <= max_distance)
+    return np.nonzero(mutual)[0], nearest_ab[mutual]
+
+
+def _erode(mask: np.ndarray, pixels: int) -> np.ndarray:
+    if pixels <= 0:
+        return mask.astype(bool)
+    kernel = np.ones((2 * pixels + 1, 2 * pixels + 1), np.uint8)
+    return cv2.erode(mask.astype(np.uint8), kernel).astype(bool)

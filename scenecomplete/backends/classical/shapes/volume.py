@@ -1,0 +1,312 @@
+"""The voxel setting every family shares: the grid around an object, what the camera saw of it,
+and the closed mesh of an occupancy.
+
+:func:`observe` builds an :class:`Observation` once per object (grid in the support frame,
+cleaned points, the free-space label and penetration depth of every voxel, the amodal cone);
+each family proposes a ``(nx, ny, nz)`` bool occupancy; :func:`finish_occupancy` makes it
+consistent with the observation (no volume in seen-empty space or below the table, the observed
+surface always inside, one solid piece) and :func:`occupancy_to_mesh` closes it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+from scipy.spatial import cKDTree
+from skimage.measure import marching_cubes
+
+from scenecomplete.backends.classical.shapes.freespace import FreeSpace
+from scenecomplete.backends.classical.shapes.support import SupportFrame, support_frame
+from scenecomplete.model import CameraIntrinsics
+
+
+@dataclass(frozen=True, eq=False)
+class VoxelGrid:
+    """An axis-aligned voxel grid in the support frame.
+
+    Attributes:
+        origin: ``(3,)`` frame coordinates of the centre of voxel ``(0, 0, 0)``, metres.
+        voxel: edge length, metres.
+        shape: ``(nx, ny, nz)``.
+    """
+
+    origin: np.ndarray
+    voxel: float
+    shape: tuple[int, int, int]
+
+    def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Voxel-centre coordinates along x, y and z, ``(nx,)``, ``(ny,)``, ``(nz,)``."""
+        return tuple(self.origin[i] + self.voxel * np.arange(self.shape[i]) for i in range(3))  # type: ignore[return-value]
+
+    def centers(self) -> np.ndarray:
+        """``(nx, ny, nz, 3)`` voxel centres in frame coordinates."""
+        x, y, z = self.axes()
+        return np.stack(np.meshgrid(x, y, z, indexing="ij"), axis=-1)
+
+    def index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Voxel indices ``(N, 3)`` of ``(N, 3)`` frame points and the ``(N,)`` in-grid mask."""
+        idx = np.floor((np.asarray(points) - self.origin) / self.voxel + 0.5).astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < np.array(self.shape)), axis=1)
+        return idx, inside
+
+    def continuous_index(self, points: np.ndarray) -> np.ndarray:
+        """``(3, N)`` fractional voxel coordinates, for ``ndimage.map_coordinates``."""
+        return ((np.asarray(points) - self.origin) / self.voxel).T
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """One object's observation, expressed in its voxel grid.
+
+    Attributes:
+        frame: the support frame.
+        grid: the voxel grid (in the support frame).
+        points: ``(N, 3)`` cleaned observed points, frame coordinates, metres.
+        free: ``(nx, ny, nz)`` bool, voxels the camera saw empty.
+        free_depth: ``(nx, ny, nz)`` float, metres a voxel lies inside seen-empty space
+            (0 outside it): a smooth penalty for shapes that bulge into it.
+        in_amodal: ``(nx, ny, nz)`` bool, voxels whose centre projects inside the amodal mask.
+        observed: ``(nx, ny, nz)`` bool, voxels holding observed points.
+        camera: ``(3,)`` camera centre, frame coordinates.
+        floor: ``(nx, ny)`` metres, per grid column the height of what the object rests on:
+            0 (the table) except under the object where another object's surface lies below
+            it (the object is stacked on, or leans on, that one).
+    """
+
+    frame: SupportFrame
+    grid: VoxelGrid
+    points: np.ndarray
+    free: np.ndarray
+    free_depth: np.ndarray
+    in_amodal: np.ndarray
+    observed: np.ndarray
+    camera: np.ndarray
+    floor: np.ndarray
+
+    @property
+    def bottom(self) -> float:
+        """Height of the lowest observed part (2nd percentile of the points), metres."""
+        return float(np.quantile(self.points[:, 2], 0.02))
+
+    @property
+    def top(self) -> float:
+        """Height of the object's top (98th percentile of the points), metres."""
+        return float(np.quantile(self.points[:, 2], 0.98))
+
+    def free_penetration(self, points: np.ndarray) -> np.ndarray:
+        """``(N,)`` metres that ``(N, 3)`` frame points lie inside seen-empty space (trilinear)."""
+        return ndimage.map_coordinates(
+            self.free_depth, self.grid.continuous_index(points), order=1, mode="constant", cval=0.0
+        )
+
+
+def clean_points(
+    points: np.ndarray, frame: SupportFrame, *, min_height: float = 0.004, max_points: int = 4000
+) -> np.ndarray:
+    """Drop table leakage and outliers from ``(N, 3)`` frame points; returns ``(M, 3)``.
+
+    At most ``max_points`` (a fixed random subset) are kept.
+    Points within ``min_height`` of the table are the table seen through the mask's border; a
+    point whose mean distance to its 8 nearest neighbours is far above the typical one is a
+    flying pixel of a depth edge.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) > max_points:
+        # A few thousand points describe a tabletop object at the grid's resolution.
+        pts = pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
+    if frame.has_table and (pts[:, 2] > min_height).sum() >= 10:
+        pts = pts[pts[:, 2] > min_height]
+    if len(pts) >= 20:
+        distances, _ = cKDTree(pts).query(pts, k=9)
+        spread = distances[:, 1:].mean(axis=1)
+        limit = np.median(spread) + 3.0 * 1.4826 * np.median(np.abs(spread - np.median(spread)))
+        pts = pts[spread <= max(limit, 1e-4)]
+    return pts
+
+
+def observe(
+    points: np.ndarray,
+    table_plane: np.ndarray | None,
+    free_space: FreeSpace,
+    amodal_mask: np.ndarray,
+    *,
+    cells_across: int = 36,
+    voxel_range: tuple[float, float] = (0.0025, 0.008),
+    back_extent: float = 1.0,
+    other_points: np.ndarray | None = None,
+) -> Observation:
+    """Build an object's :class:`Observation`.
+
+    Args:
+        points: ``(N, 3)`` camera-frame partial cloud, metres (N >= 10 after cleaning).
+        table_plane: ``(4,)`` support plane or None.
+        free_space: the frame's free-space model.
+        amodal_mask: ``(H, W)`` bool amodal silhouette.
+        cells_across: voxels along the object's largest observed dimension.
+        voxel_range: ``(min, max)`` voxel edge, metres.
+        back_extent: how far the grid reaches behind the observed points (away from the
+            camera), as a multiple of the object's largest observed dimension; the hidden back
+            can be no deeper than this.
+        other_points: ``(M, 3)`` camera-frame points of the other objects, for the floor
+            (what this object is stacked on); None: the table is the floor everywhere.
+    """
+    frame = support_frame(points, table_plane)
+    local = clean_points(frame.to_local(points), frame)
+    if len(local) < 10:
+        raise ValueError(f"too few observed points to complete a shape ({len(local)} after cleaning)")
+    low, high = np.quantile(local, 0.005, axis=0), np.quantile(local, 0.995, axis=0)
+    low, high = np.minimum(low, local.min(axis=0)), np.maximum(high, local.max(axis=0))
+    size = float(np.max(high - low))
+    voxel = float(np.clip(size / cells_across, *voxel_range))
+    pad = 2 * voxel + 0.1 * size
+    lower = np.array([low[0] - pad, low[1] - pad - 0.25 * size, 0.5 * voxel if frame.has_table else low[2] - pad])
+    upper = np.array([high[0] + back_extent * size + pad, high[1] + pad + 0.25 * size, high[2] + pad])
+    shape = tuple(int(n) for n in np.ceil((upper - lower) / voxel).astype(int) + 1)
+    grid = VoxelGrid(origin=lower, voxel=voxel, shape=shape)  # type: ignore[arg-type]
+
+    centers_cam = frame.to_camera(grid.centers().reshape(-1, 3))
+    free = free_space.is_free(centers_cam).reshape(shape)
+    # Distance into the seen-empty region, so a fit feels how far it bulges into it.
+    free_depth = ndimage.distance_transform_edt(free) * voxel
+    in_amodal = _project_into(amodal_mask, centers_cam, free_space.intrinsics).reshape(shape)
+    observed = np.zeros(shape, bool)
+    idx, inside = grid.index(local)
+    observed[tuple(idx[inside].T)] = True
+    floor = np.zeros(shape[:2])
+    if other_points is not None and len(other_points) and frame.has_table:
+        floor = _floor_under(observed, frame.to_local(other_points), grid)
+    return Observation(
+        frame=frame,
+        grid=grid,
+        points=local,
+        free=free,
+        free_depth=free_depth,
+        in_amodal=in_amodal,
+        observed=observed,
+        camera=frame.camera_center,
+        floor=floor,
+    )
+
+
+def _floor_under(observed: np.ndarray, others: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """``(nx, ny)`` heights of other objects' surfaces below the object's observed columns.
+
+    A column's floor is the highest other-object point in it that is lower than the object's
+    own lowest point there, where at least 3 such points agree (a stray edge pixel of a
+    neighbour must not cut the object); other columns stay at the table (0).
+    """
+    idx, _ = grid.index(others)
+    # Points above or below the grid still mark their column: only x and y must be inside.
+    in_columns = (idx[:, 0] >= 0) & (idx[:, 0] < grid.shape[0]) & (idx[:, 1] >= 0) & (idx[:, 1] < grid.shape[1])
+    idx, heights = idx[in_columns], others[in_columns, 2]
+    _, _, zs = grid.axes()
+    seen_columns = observed.any(axis=2)
+    own_lowest = np.where(seen_columns, zs[np.argmax(observed, axis=2)], -np.inf)
+    below = heights < own_lowest[idx[:, 0], idx[:, 1]] - grid.voxel
+    floor = np.zeros(grid.shape[:2])
+    count = np.zeros(grid.shape[:2], int)
+    np.maximum.at(floor, (idx[below, 0], idx[below, 1]), heights[below])
+    np.add.at(count, (idx[below, 0], idx[below, 1]), 1)
+    footprint = seen_columns & (count >= 3)
+    return np.where(footprint, np.clip(floor, 0.0, None), 0.0)
+
+
+def _project_into(mask: np.ndarray, points_cam: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
+    z = points_cam[:, 2]
+    safe = np.where(z > 1e-6, z, 1.0)
+    u = np.floor(intrinsics.fx * points_cam[:, 0] / safe + intrinsics.cx + 0.5).astype(np.int64)
+    v = np.floor(intrinsics.fy * points_cam[:, 1] / safe + intrinsics.cy + 0.5).astype(np.int64)
+    inside = (z > 1e-6) & (u >= 0) & (u < mask.shape[1]) & (v >= 0) & (v < mask.shape[0])
+    hit = np.zeros(len(points_cam), bool)
+    hit[inside] = mask[v[inside], u[inside]]
+    return hit
+
+
+def finish_occupancy(occupancy: np.ndarray, observation: Observation) -> np.ndarray:
+    """Make a family's proposal consistent with the observation; ``(nx, ny, nz)`` bool.
+
+    Seen-empty voxels are removed, and so is everything below the floor (the table is the
+    grid's bottom, and where the object is stacked on another, that one's surface),
+    voxels holding observed points are added, cavities are filled, and only the pieces that
+    touch the observed surface are kept (a carve can cut off slivers that belong to nothing).
+    """
+    _, _, zs = observation.grid.axes()
+    above_floor = zs[None, None, :] >= observation.floor[:, :, None]
+    allowed = ~observation.free & above_floor
+    occ = (occupancy & allowed) | observation.observed
+    # Filling cavities must not bring back what was carved.
+    occ = (ndimage.binary_fill_holes(occ) & allowed) | observation.observed
+    labels, count = ndimage.label(occ)
+    if count > 1:
+        touching = np.unique(labels[observation.observed & occ])
+        touching = touching[touching > 0]
+        if touching.size == 0:
+            touching = np.array([np.argmax(np.bincount(labels.ravel())[1:]) + 1])
+        sizes = ndimage.sum(occ, labels, touching)
+        # Small pieces of the observed surface (stray points) do not deserve a body.
+        keep = touching[sizes >= 0.05 * sizes.max()]
+        occ = np.isin(labels, keep)
+    return occ
+
+
+def occupancy_to_mesh(
+    occupancy: np.ndarray,
+    observation: Observation,
+    *,
+    smoothing_iterations: int = 3,
+    max_faces: int = 6000,
+) -> trimesh.Trimesh:
+    """The closed mesh of an occupancy, in the camera frame, metres.
+
+    Marching cubes on the zero-padded grid always gives a closed surface; Taubin smoothing
+    (which keeps the volume) takes off the voxel staircase; vertices pushed below the table
+    by smoothing are put back on it. Large meshes are decimated while that keeps them closed.
+    """
+    if not occupancy.any():
+        raise ValueError("empty occupancy: nothing to mesh")
+    mesh = _closed_surface(occupancy, observation, smoothing_iterations, max_faces, 0.7)
+    if not mesh.is_watertight:
+        # A stronger blur removes the remaining pinch points (two voxels touching at an edge).
+        mesh = _closed_surface(ndimage.binary_closing(occupancy), observation, 0, None, 1.2)
+    if not mesh.is_watertight:
+        raise RuntimeError("marching cubes produced an open surface")
+    mesh.apply_transform(observation.frame.matrix)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def _closed_surface(
+    occupancy: np.ndarray, observation: Observation, smoothing_iterations: int, max_faces: int | None, blur: float
+) -> trimesh.Trimesh:
+    grid = observation.grid
+    padded = np.pad(occupancy.astype(np.float32), 2)
+    # A binary field puts the saddle of an ambiguous cube face exactly on the iso-level, where
+    # marching cubes joins two sheets in a non-manifold edge; a slight blur breaks those ties
+    # (and rounds the voxel staircase).
+    field = ndimage.gaussian_filter(padded, sigma=blur)
+    vertices, faces, _, _ = marching_cubes(field, level=0.5, allow_degenerate=False)
+    local = (vertices - 2.0) * grid.voxel + grid.origin
+    if observation.frame.has_table:
+        local[:, 2] = np.maximum(local[:, 2], 0.0)
+    mesh = trimesh.Trimesh(local, faces[:, ::-1], process=True)
+    if smoothing_iterations > 0:
+        trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=-0.53, iterations=smoothing_iterations)
+        if observation.frame.has_table:
+            mesh.vertices[:, 2] = np.maximum(mesh.vertices[:, 2], 0.0)
+    if max_faces is not None and len(mesh.faces) > max_faces:
+        mesh = _decimate_closed(mesh, max_faces)
+    return mesh
+
+
+def _decimate_closed(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
+    import open3d as o3d
+
+    o3d_mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+    out = o3d_mesh.simplify_quadric_decimation(target_number_of_triangles=target_faces)
+    decimated = trimesh.Trimesh(np.asarray(out.vertices), np.asarray(out.triangles), process=True)
+    # Quadric collapse can pinch a thin part into a non-manifold edge: then keep the original.
+    return decimated if decimated.is_watertight and decimated.is_winding_consistent else mesh

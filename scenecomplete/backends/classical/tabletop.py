@@ -1,0 +1,1066 @@
+"""Geometric analysis of a tabletop RGB-D frame, shared by the classical enumerate and segment.
+
+One call finds the table plane and splits what stands on it into objects, class-agnostically:
+
+1. **Table**: RANSAC plane on the back-projected depth (subsampled), refined by least squares,
+   normal towards the camera. The support surface is preferred over an object's face by
+   penalising planes with many points behind them. Too few inliers means "no table": the
+   analysis goes on over the whole frame and says so in its message.
+2. **Over-segmentation** in image space of the pixels above the table: connected components of
+   the pixels that lie on no edge, where an edge is a depth discontinuity (relative to depth),
+   a concave crease (the convexity criterion of LCCP, Stein et al. 2014, on finite-difference
+   normals: ``(n_b - n_a) . (x_b - x_a) < 0``), or a colour discontinuity (Lab). Convex creases
+   are not edges: they join the faces of one object.
+3. **Merging** on the region adjacency graph: two regions merge when their shared boundary is
+   mostly neither a depth jump nor concave and their shading-invariant colours are alike;
+   small fragments (texture, noise) join their most similar neighbour across any boundary that
+   is not a depth jump.
+4. **Completion of the masks**: pixels without depth (dropout at edges, dark or shiny spots) and
+   the object's lowest millimetres, which the height threshold leaves on the table, join the
+   nearest object when their colour is closer to that object's than to the table's.
+
+The analysis is cached per frame and parameters, so the enumerator and the segmenter of one
+run share it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import heapq
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy import ndimage
+
+from scenecomplete.geometry.camera import pixel_rays
+from scenecomplete.geometry.plane import fit_plane_ransac, signed_distance
+from scenecomplete.model import RGBDFrame
+
+
+class TabletopParams(BaseModel):
+    """Parameters of the tabletop analysis (plane, edges, merging); all enter artifact keys."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    seed: int = Field(default=0, description="Seed of the RANSAC plane sampler.")
+    plane_threshold: float = Field(default=0.008, gt=0, description="RANSAC inlier distance to the table plane, metres.")
+    ransac_iterations: int = Field(default=300, ge=1, description="Number of RANSAC plane hypotheses.")
+    ransac_sample: int = Field(default=4000, ge=3, description="Points subsampled to score RANSAC hypotheses.")
+    below_penalty: float = Field(
+        default=0.5, ge=0, description="RANSAC score penalty per point behind a plane (prefers the support surface)."
+    )
+    min_plane_fraction: float = Field(
+        default=0.15, ge=0, le=1, description="Fraction of valid depth pixels the table must cover to count as found."
+    )
+    plane_normal_tolerance_deg: float = Field(
+        default=15.0, gt=0, lt=90, description="Table inliers' normals must mostly lie within this angle of the plane's, degrees."
+    )
+    table_colour_sigma: float = Field(
+        default=5.0, gt=0, description="Colour distance from the table (in its standard deviations) that marks a flat object."
+    )
+    min_height: float = Field(default=0.006, ge=0, description="Height above the table where objects start, metres.")
+    max_height: float = Field(default=0.5, gt=0, description="Height above the table where objects end, metres.")
+    depth_edge_abs: float = Field(default=0.01, gt=0, description="Smallest depth jump across 2 pixels that is an edge, metres.")
+    depth_edge_rel: float = Field(default=0.02, ge=0, description="Depth jump across 2 pixels that is an edge, as a fraction of depth.")
+    normal_radius: int = Field(default=3, ge=1, description="Half-size of the window smoothing points for normals, pixels.")
+    concave_angle_deg: float = Field(default=25.0, gt=0, lt=180, description="Normal angle across a concave crease that is an edge, degrees.")
+    colour_edge: float = Field(default=14.0, gt=0, description="Lab difference across 2 pixels that is a colour edge.")
+    colour_merge: float = Field(
+        default=10.0, gt=0, description="Shading-invariant colour distance below which adjacent regions merge."
+    )
+    crease_colour_merge: float = Field(
+        default=4.0, ge=0, description="Colour distance below which regions merge across a concave crease (not a depth jump)."
+    )
+    geometric_boundary: float = Field(
+        default=0.4, gt=0, le=1, description="Fraction of depth-jump or concave pixels that makes a boundary a cut."
+    )
+    jump_boundary: float = Field(
+        default=0.5, gt=0, le=1, description="Fraction of depth-jump pixels that keeps even small fragments apart."
+    )
+    fragment_fraction: float = Field(
+        default=0.0015, ge=0, description="Regions smaller than this fraction of the image join a neighbour."
+    )
+    min_object_fraction: float = Field(
+        default=0.0006, ge=0, description="Objects smaller than this fraction of the image are dropped."
+    )
+    min_object_height: float = Field(default=0.012, ge=0, description="Objects must reach this height above the table, metres.")
+    bridge_gap_fraction: float = Field(
+        default=0.04, ge=0, description="Widest occluder that may split one object in two, as a fraction of the image size."
+    )
+    fill_radius: int = Field(default=8, ge=0, description="How far masks may grow into pixels without depth, pixels.")
+
+
+@dataclass(frozen=True, eq=False)
+class TabletopObject:
+    """One object found above the table.
+
+    Attributes:
+        mask: ``(H, W)`` bool visible mask (includes colour-completed pixels without depth).
+        score: confidence in [0, 1] from boundary strength, size and compactness.
+        colour: basic colour name ("red", ..., "grey", "black").
+        shape: rough shape name ("box", "cylinder", "round object", "elongated object",
+            "flat object", "object").
+        extent: ``(3,)`` metres: footprint major, footprint minor, height above the table (a PCA
+            extent of the visible points when there is no table).
+    """
+
+    mask: np.ndarray
+    score: float
+    colour: str
+    shape: str
+    extent: np.ndarray
+
+    @property
+    def name(self) -> str:
+        """The prompt this object would get from a describer: ``"red box"``."""
+        return f"{self.colour} {self.shape}"
+
+
+@dataclass(frozen=True, eq=False)
+class TabletopAnalysis:
+    """Result of :func:`analyze_tabletop`.
+
+    Attributes:
+        table_plane: ``(4,)`` plane ``n . x + d = 0``, camera frame, normal up (``d > 0``),
+            or None when no table was found.
+        objects: best score first; masks are pairwise disjoint.
+        message: what was found, for logs and the segmentation's message.
+    """
+
+    table_plane: np.ndarray | None
+    objects: list[TabletopObject]
+    message: str
+
+
+# ------------------------------------------------------------------------------- the analysis
+
+
+def analyze_tabletop(
+    frame: RGBDFrame, params: TabletopParams | None = None, *, trace: dict[str, np.ndarray] | None = None
+) -> TabletopAnalysis:
+    """Find the table plane and the objects on it (uncached; see :func:`cached_tabletop_analysis`).
+
+    ``trace``, when given, is filled with the intermediate images (cropped to the objects'
+    box) for inspection: edge maps, the over-segmentation and the merged labels.
+    """
+    params = params or TabletopParams()
+    height_px, width_px = frame.shape
+    image_area = height_px * width_px
+    valid = frame.valid_depth
+    depth = _denoised_depth(frame.depth, valid)
+    points = pixel_rays(frame.intrinsics).astype(np.float32) * depth[..., None]  # (H, W, 3)
+
+    # The table check needs normals of every surface; at half resolution they are cheap enough.
+    coarse_valid = valid[::2, ::2]
+    coarse_normals, _ = _normals(points[::2, ::2], coarse_valid, max(1, params.normal_radius // 2))
+    plane, plane_note = _find_table(points[valid], points[::2, ::2][coarse_valid], coarse_normals[coarse_valid], params)
+    # Colour statistics on a 5x5 blur (noise); colour edges (below) on a 3x3 one (sharper).
+    rgb_blur = cv2.GaussianBlur(frame.rgb, (5, 5), 0)
+    if plane is not None:
+        height = signed_distance(points.reshape(-1, 3), plane).reshape(depth.shape).astype(np.float32)
+        height[~valid] = 0.0
+        at_table = valid & (np.abs(height) <= params.min_height)
+        # Only what stands over the table counts: not the wall or the floor seen beyond it. The
+        # table's extent comes from pixels at its height that also face up (a wall meets the
+        # table's height along its foot, but faces sideways).
+        facing_up = at_table[::2, ::2] & (coarse_normals @ plane[:3].astype(np.float32) > 0.85)
+        over_table, within_table = _over_table(points, plane, points[::2, ::2][facing_up], valid)
+        foreground = over_table & (height > params.min_height) & (height < params.max_height)
+        lab = cv2.cvtColor(rgb_blur.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+        # Flat things (a fork, a lid) barely rise above the depth noise; their colour tells them
+        # from the table. Isolated specks of either kind are noise.
+        unlike_table = valid & _unlike_table(lab, at_table, params)
+        # Pixels right next to a standing object mix its colour into the table's (blur,
+        # antialiasing): they are the object's outline, not a flat object.
+        outline = cv2.dilate(foreground.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        flat = _open(over_table & at_table & unlike_table & ~outline, ~valid)
+        foreground = _open(foreground, ~valid) | flat
+        table_pixels = at_table & ~flat
+    else:
+        height = None
+        foreground = within_table = valid.copy()
+        table_pixels = unlike_table = np.zeros_like(valid)
+    # Specks far from everything would only widen the crop below; they are noise.
+    foreground = _components(foreground, min_pixels=12, connectivity=8) > 0
+
+    nothing = f"{plane_note}; nothing stands on the table" if plane is not None else f"{plane_note}; no object found"
+    if not foreground.any():
+        return TabletopAnalysis(table_plane=plane, objects=[], message=nothing)
+
+    # Everything from here on looks only at the objects and a margin of table around them.
+    margin = 4 * params.fill_radius + 2 * params.normal_radius + 4
+    rows, cols = np.nonzero(foreground)
+    crop = (
+        slice(max(0, rows.min() - margin), min(height_px, rows.max() + margin + 1)),
+        slice(max(0, cols.min() - margin), min(width_px, cols.max() + margin + 1)),
+    )
+    valid, depth, points = valid[crop], depth[crop], points[crop]
+    foreground, table_pixels, unlike_table, within_table = (
+        foreground[crop],
+        table_pixels[crop],
+        unlike_table[crop],
+        within_table[crop],
+    )
+    height = height[crop] if height is not None else None
+    # Normals from the objects' points only: the table must not bend a thin object's normals.
+    normals, smoothed = _normals(points, foreground, params.normal_radius)
+
+    rgb_blur = rgb_blur[crop]
+    jump = _depth_edges(depth, valid, params)
+    concave = _concave_edges(normals, smoothed, params)
+    # Normals mix both sides of a depth jump; a crease found there is an artefact.
+    near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * params.normal_radius + 3,) * 2, np.uint8)).astype(bool)
+    concave &= ~near_jump
+    lab_sharp = cv2.cvtColor(cv2.GaussianBlur(frame.rgb[crop], (3, 3), 0).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+    colour_edge = _colour_edges(lab_sharp, params.colour_edge)
+
+    edges = foreground & (jump | concave | colour_edge)
+    labels = _components(foreground & ~edges, min_pixels=12)
+    labels = _fill_nearest(labels, foreground, max_distance=2 * params.normal_radius + 3)
+    regions = labels
+    labels = _merge_regions(
+        labels,
+        jump=jump,
+        concave=concave,
+        rgb=rgb_blur,
+        fragment_pixels=max(1, int(params.fragment_fraction * image_area)),
+        params=params,
+    )
+    min_pixels = max(1, int(params.min_object_fraction * image_area))
+    if trace is not None:
+        trace.update(crop=np.array([[crop[0].start, crop[0].stop], [crop[1].start, crop[1].stop]]), jump=jump,
+                     concave=concave, colour_edge=colour_edge, foreground=foreground, regions=regions, merged=labels)
+    gap_px = int(round(params.bridge_gap_fraction * max(height_px, width_px)))
+    labels = _bridge_occlusions(labels, points, valid, rgb_blur, frame.intrinsics.fx, gap_px, params)
+    if trace is not None:
+        trace["bridged"] = labels
+    labels = _drop_weak_regions(labels, height, unlike_table, within_table, params, min_pixels=min_pixels)
+    if labels.max() == 0:
+        return TabletopAnalysis(table_plane=plane, objects=[], message=nothing)
+
+    core = labels  # masks before completion: only pixels with depth, for 3D statistics
+    labels = _complete_masks(labels, valid, table_pixels, rgb_blur, params)
+    objects = _describe_objects(
+        labels, core, points, normals, rgb_blur, plane, jump | concave, min_pixels, params, crop, frame.shape
+    )
+    objects.sort(key=lambda obj: -obj.score)
+    return TabletopAnalysis(table_plane=plane, objects=objects, message=f"{plane_note}; {len(objects)} object(s) found")
+
+
+# ------------------------------------------------------------------------------- the cache
+
+_CACHE: OrderedDict[str, TabletopAnalysis] = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+_CACHE_SIZE = 8
+
+
+def frame_digest(frame: RGBDFrame, params: TabletopParams) -> str:
+    """Content key of a frame and the analysis parameters (blake2b of the arrays and JSON)."""
+    digest = hashlib.blake2b(digest_size=16)
+    for array in (frame.depth, frame.rgb):
+        digest.update(str(array.shape).encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    digest.update(frame.intrinsics.model_dump_json().encode())
+    digest.update(params.model_dump_json().encode())
+    return digest.hexdigest()
+
+
+def cached_tabletop_analysis(frame: RGBDFrame, params: TabletopParams | None = None) -> TabletopAnalysis:
+    """:func:`analyze_tabletop` through a small per-process LRU keyed by content, so that the
+    enumerator and the segmenter of one frame analyse it once. Thread-safe; the analysis is
+    immutable (its masks are read-only)."""
+    params = params or TabletopParams()
+    key = frame_digest(frame, params)
+    with _CACHE_LOCK:
+        if key in _CACHE:
+            _CACHE.move_to_end(key)
+            return _CACHE[key]
+    analysis = analyze_tabletop(frame, params)
+    for obj in analysis.objects:
+        obj.mask.setflags(write=False)
+    with _CACHE_LOCK:
+        _CACHE[key] = analysis
+        _CACHE.move_to_end(key)
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return analysis
+
+
+def clear_tabletop_cache() -> None:
+    """Forget every cached analysis (for tests and memory-bound workers)."""
+    with _CACHE_LOCK:
+        _CACHE.clear()
+
+
+# ------------------------------------------------------------------------------- table
+
+
+def _find_table(
+    points: np.ndarray, check_points: np.ndarray, check_normals: np.ndarray, params: TabletopParams
+) -> tuple[np.ndarray | None, str]:
+    """The table plane of ``(N, 3)`` valid points, or None with the reason; ``(M, 3)``
+    ``check_points`` with their ``(M, 3)`` normals test the plane's flatness.
+
+    A plane counts as the table when it holds ``min_plane_fraction`` of the points and its
+    inliers are locally planar with its orientation: a gently curved surface (a large ball
+    filling the view) also has a band of points within the threshold of some plane, but
+    their normals disagree with it.
+    """
+    if len(points) < 100:
+        return None, f"no table plane: only {len(points)} pixels have depth"
+    rng = np.random.default_rng(params.seed)
+    fit = fit_plane_ransac(
+        points,
+        rng,
+        threshold=params.plane_threshold,
+        iterations=params.ransac_iterations,
+        sample_size=params.ransac_sample,
+        below_penalty=params.below_penalty,
+    )
+    fraction = fit.inlier_count / len(points)
+    if fraction < params.min_plane_fraction:
+        return None, (
+            f"no table plane: the largest plane covers {fraction:.0%} of the depth pixels "
+            f"(needs {params.min_plane_fraction:.0%})"
+        )
+    on_plane = np.abs(signed_distance(check_points, fit.plane)) < params.plane_threshold
+    inlier_normals = check_normals[on_plane]
+    inlier_normals = inlier_normals[np.linalg.norm(inlier_normals, axis=1) > 0.5]
+    if len(inlier_normals):
+        agreeing = float(np.mean(inlier_normals @ fit.plane[:3] > np.cos(np.radians(params.plane_normal_tolerance_deg))))
+    else:
+        agreeing = 0.0
+    if agreeing < 0.5:
+        return None, (
+            f"no table plane: the largest plane ({fraction:.0%} of the depth pixels) is not a flat surface "
+            f"(only {agreeing:.0%} of its points have normals within {params.plane_normal_tolerance_deg:g} degrees)"
+        )
+    return fit.plane, f"table plane covers {fraction:.0%} of the depth pixels"
+
+
+# ------------------------------------------------------------------------------- pixel cues
+
+
+def _over_table(
+    points: np.ndarray, plane: np.ndarray, table: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Valid pixels whose point, dropped onto the plane, lands on the table: ``(H, W)`` bool
+    within the table grown by 3 cm, and ``(H, W)`` bool within the table itself.
+
+    The table's extent is the convex hull of ``(N, 3)`` table points in plane coordinates,
+    rasterised at 5 mm. The grown hull admits the pixels that may belong to objects (they
+    overhang a little; a partly hidden table edge is rough), so a wall or shelf behind the
+    table is not taken for an object; an object must also lie mostly within the table itself,
+    which drops a wall standing right at the table's edge.
+    """
+    normal = plane[:3]
+    e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    basis = np.stack([e1, e2], axis=1).astype(np.float32)  # (3, 2)
+    if len(table) < 3:
+        return valid.copy(), valid.copy()
+    table_xy = table[:: max(1, len(table) // 20000)] @ basis
+    cell, grow = 0.005, 0.03
+    low = table_xy.min(axis=0) - grow - cell
+    shape = tuple(np.ceil((table_xy.max(axis=0) + grow + cell - low) / cell).astype(int) + 1)
+    if shape[0] * shape[1] > 4_000_000:  # a table many metres wide: no limit worth drawing
+        return valid.copy(), valid.copy()
+    hull = cv2.convexHull(((table_xy - low) / cell).astype(np.int32))
+    strict = np.zeros((shape[1], shape[0]), np.uint8)
+    cv2.fillConvexPoly(strict, hull, 1)
+    radius = int(round(grow / cell))
+    grown = cv2.dilate(strict, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)))
+    cells = np.floor((points[valid] @ basis - low) / cell).astype(np.int64)
+    within = (cells[:, 0] >= 0) & (cells[:, 0] < shape[0]) & (cells[:, 1] >= 0) & (cells[:, 1] < shape[1])
+    results = []
+    for raster in (grown, strict):
+        hit = np.zeros(len(cells), bool)
+        hit[within] = raster[cells[within, 1], cells[within, 0]] > 0
+        inside = np.zeros(valid.shape, bool)
+        inside[valid] = hit
+        results.append(inside)
+    return results[0], results[1]
+
+
+def _open(mask: np.ndarray, unknown: np.ndarray) -> np.ndarray:
+    """Morphological opening (3x3) of ``mask`` that treats ``unknown`` pixels (no depth) as
+    belonging to it, so dropout next to a thin part does not erase the part too."""
+    opened = cv2.morphologyEx((mask | unknown).astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    return opened.astype(bool) & mask
+
+
+def _unlike_table(lab: np.ndarray, table: np.ndarray, params: TabletopParams) -> np.ndarray:
+    """``(H, W)`` bool: pixels whose colour is unlikely under the table's colour distribution.
+
+    The table's Lab colour is modelled as one Gaussian, estimated on its pixels and re-estimated
+    without the 3-sigma outliers (objects' lowest parts, flat objects). Lightness gets extra
+    variance, since shadows and lighting gradients change it more than hue.
+    """
+    samples = lab[table]
+    if len(samples) < 100:
+        return np.zeros(table.shape, bool)
+    samples = samples[:: max(1, len(samples) // 20000)].astype(np.float64)
+    extra = np.diag([4.0**2, 2.0**2, 2.0**2])
+    inside = np.ones(len(samples), bool)
+    for _ in range(2):
+        mean = samples[inside].mean(axis=0)
+        precision = np.linalg.inv(np.cov(samples[inside].T) + extra)
+        centred = samples - mean
+        inside = np.einsum("ni,ij,nj->n", centred, precision, centred) < 9.0
+    centred = (lab - mean.astype(np.float32)).reshape(-1, 3)
+    distance_sq = np.einsum("ni,ij,nj->n", centred, precision.astype(np.float32), centred).reshape(table.shape)
+    return distance_sq > params.table_colour_sigma**2
+
+
+
+def _denoised_depth(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``(H, W)`` float32 depth after a 5x5 median (speckle and quantisation steps), 0 where
+    invalid. The median is used only where it stays close to the raw value: next to holes it
+    is pulled towards the zeros."""
+    raw = np.where(valid, depth, 0.0).astype(np.float32)
+    median = cv2.medianBlur(raw, 5)
+    keep = valid & (median > 0) & (np.abs(median - raw) < 0.01)
+    return np.where(keep, median, raw).astype(np.float32)
+
+
+def _depth_edges(depth: np.ndarray, valid: np.ndarray, params: TabletopParams) -> np.ndarray:
+    """``(H, W)`` bool: pixels where the depth jumps across their two neighbours (u or v).
+
+    The threshold grows with depth (noise and the footprint of a pixel grow with it); a jump to
+    a pixel without depth is unknown, not an edge.
+    """
+    edges = np.zeros(depth.shape, bool)
+    threshold = np.maximum(params.depth_edge_abs, params.depth_edge_rel * depth)
+    for axis in (0, 1):
+        ahead = np.roll(depth, -1, axis)
+        behind = np.roll(depth, 1, axis)
+        both = valid & (ahead > 0) & (behind > 0)
+        edges |= both & (np.abs(ahead - behind) > threshold)
+        # A jump next to a hole still separates the two sides that do have depth.
+        edges |= valid & (ahead > 0) & (np.abs(ahead - depth) > threshold)
+        edges |= valid & (behind > 0) & (np.abs(behind - depth) > threshold)
+    edges[[0, -1], :] = False
+    edges[:, [0, -1]] = False
+    return edges
+
+
+def _normals(points: np.ndarray, weights: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel unit normals towards the camera from a smoothed point map.
+
+    Points are averaged over a ``(2r+1)^2`` window of the pixels in ``weights`` (normalised box
+    filter, so holes and other regions do not pull the average), then the normal is the cross
+    product of central differences ``r`` pixels apart.
+
+    Returns:
+        ``(H, W, 3)`` float32 normals (zeros where undefined) and the ``(H, W, 3)`` smoothed points.
+    """
+    size = (2 * radius + 1, 2 * radius + 1)
+    w = weights.astype(np.float32)
+    count = cv2.boxFilter(w, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    summed = cv2.boxFilter(points * w[..., None], -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    enough = weights & (count >= 0.3 * size[0] * size[1])
+    smoothed = np.where(enough[..., None], summed / np.maximum(count, 1.0)[..., None], 0.0).astype(np.float32)
+
+    r = radius
+    du = np.zeros_like(smoothed)
+    dv = np.zeros_like(smoothed)
+    du[:, r:-r] = smoothed[:, 2 * r :] - smoothed[:, : -2 * r]
+    dv[r:-r] = smoothed[2 * r :] - smoothed[: -2 * r]
+    ok = np.zeros_like(enough)
+    ok[r:-r, r:-r] = (
+        enough[r:-r, r:-r]
+        & enough[r:-r, 2 * r :]
+        & enough[r:-r, : -2 * r]
+        & enough[2 * r :, r:-r]
+        & enough[: -2 * r, r:-r]
+    )
+    normals = np.cross(du, dv)
+    length = np.linalg.norm(normals, axis=-1)
+    ok &= length > 1e-12
+    normals = np.where(ok[..., None], normals / np.maximum(length, 1e-12)[..., None], 0.0)
+    # Orient towards the camera: the camera is at the origin, so n . x < 0.
+    flip = np.einsum("hwc,hwc->hw", normals, smoothed) > 0
+    normals[flip] *= -1
+    return normals.astype(np.float32), smoothed
+
+
+def _concave_edges(normals: np.ndarray, points: np.ndarray, params: TabletopParams) -> np.ndarray:
+    """``(H, W)`` bool: pixels on a concave crease (Stein et al.'s convexity criterion).
+
+    Across a pixel, compare the normals ``k`` pixels before and after it (u, v and both
+    diagonals): the crease is concave when ``(n_b - n_a) . (x_b - x_a) < 0`` and the normals
+    differ by more than the angle. A convex crease (a box's edge) is not a cut.
+    """
+    k = params.normal_radius + 1
+    cos_limit = np.cos(np.radians(params.concave_angle_deg))
+    height, width = normals.shape[:2]
+    edges = np.zeros((height, width), bool)
+    defined = np.any(normals != 0, axis=-1)
+    for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        # a = pixel - k*(dv, du), b = pixel + k*(dv, du), over the interior that has both.
+        sv, su = k * dv, k * du
+        v0, v1 = k, height - k
+        u0, u1 = k, width - k
+        centre = (slice(v0, v1), slice(u0, u1))
+        a = (slice(v0 - sv, v1 - sv), slice(u0 - su, u1 - su))
+        b = (slice(v0 + sv, v1 + sv), slice(u0 + su, u1 + su))
+        na, nb = normals[a], normals[b]
+        both = defined[a] & defined[b]
+        bent = np.einsum("hwc,hwc->hw", na, nb) < cos_limit
+        closing = np.einsum("hwc,hwc->hw", nb - na, points[b] - points[a]) < 0
+        edges[centre] |= both & bent & closing
+    return edges
+
+
+def _colour_edges(lab: np.ndarray, threshold: float) -> np.ndarray:
+    """``(H, W)`` bool: pixels whose neighbours (u or v) differ by more than ``threshold`` in
+    Lab (lightness at 0.7 weight: shading changes lightness more than hue).
+
+    Two spans: the neighbours 1 pixel away for sharp edges, and 2 pixels away (against 1.5x the
+    threshold) for edges the optics or the blur spread over a few pixels.
+    """
+    weights = np.array([0.7, 1.0, 1.0], np.float32)
+    edges = np.zeros(lab.shape[:2], bool)
+    for step, limit in ((1, threshold), (2, 1.5 * threshold)):
+        for axis in (0, 1):
+            difference = (np.roll(lab, -step, axis) - np.roll(lab, step, axis)) * weights
+            edges |= np.einsum("hwc,hwc->hw", difference, difference) > limit**2
+    return edges
+
+
+def _components(mask: np.ndarray, *, min_pixels: int, connectivity: int = 4) -> np.ndarray:
+    """``(H, W)`` int32 labels of the connected components of ``mask`` (0 = none); components
+    under ``min_pixels`` are left unlabelled (for the nearest-region fill)."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=connectivity)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_pixels
+    keep[0] = False
+    relabel = np.zeros(count, np.int32)
+    relabel[keep] = np.arange(1, keep.sum() + 1, dtype=np.int32)
+    return relabel[labels]
+
+
+def _fill_nearest(labels: np.ndarray, where: np.ndarray, max_distance: float) -> np.ndarray:
+    """Give every unlabelled pixel of ``where`` within ``max_distance`` pixels of a labelled one
+    the label of its nearest labelled pixel (edge bands are a few pixels wide; a speck further
+    away belongs to nothing)."""
+    if labels.max() == 0:
+        return labels
+    holes = where & (labels == 0)
+    if not holes.any():
+        return labels
+    distance, (iv, iu) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+    holes &= distance <= max_distance
+    filled = labels.copy()
+    filled[holes] = labels[iv[holes], iu[holes]]
+    return filled
+
+
+# ------------------------------------------------------------------------------- merging
+
+
+def colour_distance(rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
+    """Distance between ``(..., 3)`` RGB colours (0-255, e.g. region means) that tolerates
+    shading: the chromaticity ``rgb / (r + g + b)`` difference (x100) plus a small
+    log-intensity term, so a box's lit and shaded faces are close while a black and a white
+    object are not. The chromaticity of dark colours is mostly noise, so it is damped by the
+    darker colour's intensity. Returns ``(...)``."""
+    rgb_a = np.asarray(rgb_a, np.float64)
+    rgb_b = np.asarray(rgb_b, np.float64)
+    total_a = np.maximum(rgb_a.sum(-1), 1.0)
+    total_b = np.maximum(rgb_b.sum(-1), 1.0)
+    chroma = 100.0 * np.linalg.norm(rgb_a / total_a[..., None] - rgb_b / total_b[..., None], axis=-1)
+    darkness = np.minimum(1.0, np.minimum(total_a, total_b) / 180.0)
+    lightness = 8.0 * np.abs(np.log((total_a / 3.0 + 12.0) / (total_b / 3.0 + 12.0)))
+    return chroma * darkness + lightness
+
+
+def _merge_regions(
+    labels: np.ndarray,
+    *,
+    jump: np.ndarray,
+    concave: np.ndarray,
+    rgb: np.ndarray,
+    fragment_pixels: int,
+    params: TabletopParams,
+) -> np.ndarray:
+    """Merge regions of the adjacency graph (union-find, most similar pair first).
+
+    A boundary is a *cut* when more than ``geometric_boundary`` of its pixel pairs lie on a depth
+    jump or a concave crease; regions on either side of a cut stay apart. Across other
+    boundaries, regions merge when their colours are alike. A fragment (under
+    ``fragment_pixels``) is handled first: it joins a neighbour that encloses it or is of a
+    similar colour (tiny ones join across colour edges too), unless the boundary is mostly a
+    depth jump.
+    """
+    count = int(labels.max())
+    if count <= 1:
+        return labels
+    flat = labels.ravel()
+    area = np.bincount(flat, minlength=count + 1).astype(np.float64)
+    rgb_sum = np.stack(
+        [np.bincount(flat, weights=rgb[..., c].ravel().astype(np.float64), minlength=count + 1) for c in range(3)], 1
+    )
+
+    # Boundary statistics per adjacent pair: pixel pairs, of which on a jump, of which concave;
+    # and each region's whole outline (pairs with any other label, the background included).
+    codes, n_jump, n_geometric = [], [], []
+    perimeter = np.zeros(count + 1)
+    for first, second in (
+        (np.s_[:, :-1], np.s_[:, 1:]),
+        (np.s_[:-1, :], np.s_[1:, :]),
+    ):
+        la, lb = labels[first], labels[second]
+        differ = la != lb
+        perimeter += np.bincount(la[differ], minlength=count + 1) + np.bincount(lb[differ], minlength=count + 1)
+        across = differ & (la > 0) & (lb > 0)
+        low, high = np.minimum(la[across], lb[across]), np.maximum(la[across], lb[across])
+        codes.append(low.astype(np.int64) * (count + 1) + high)
+        jumped = jump[first] | jump[second]
+        n_jump.append(jumped[across])
+        n_geometric.append((jumped | concave[first] | concave[second])[across])
+    codes_all = np.concatenate(codes)
+    if codes_all.size == 0:
+        return labels
+    unique, inverse = np.unique(codes_all, return_inverse=True)
+    totals = np.bincount(inverse).astype(np.float64)
+    jumps = np.bincount(inverse, weights=np.concatenate(n_jump).astype(np.float64))
+    geometric = np.bincount(inverse, weights=np.concatenate(n_geometric).astype(np.float64))
+    adjacency: dict[int, dict[int, np.ndarray]] = {}
+    for code, stats in zip(unique.tolist(), np.stack([totals, jumps, geometric], axis=1)):
+        a, b = divmod(code, count + 1)
+        adjacency.setdefault(a, {})[b] = stats
+        adjacency.setdefault(b, {})[a] = stats
+
+    parent = np.arange(count + 1)
+    version = np.zeros(count + 1, np.int64)
+
+    def find(x: int) -> int:
+        root = x
+        while parent[root] != root:
+            root = parent[root]
+        while parent[x] != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    def priority(a: int, b: int) -> float | None:
+        """Merge priority of two current regions (lower first), None if they must stay apart."""
+        total, jumped, geometric = adjacency[a][b]
+        jump_fraction = jumped / total
+        cut = geometric / total > params.geometric_boundary
+        distance = float(colour_distance(rgb_sum[a] / area[a], rgb_sum[b] / area[b]))
+        small = a if area[a] <= area[b] else b
+        if area[small] < fragment_pixels and jump_fraction <= params.jump_boundary:
+            # A fragment joins a neighbour of its colour (a sliver between creases) or, across a
+            # boundary with no depth jump at all, one that surrounds it (print on a box, a
+            # highlight) or any neighbour when it is tiny. A small region of another colour at a
+            # crease or a step is a small object of its own (a fork on a plate).
+            seamless = jump_fraction <= 0.1
+            enclosed = seamless and total / max(1.0, perimeter[small]) >= 0.6
+            tiny = seamless and not cut and area[small] < fragment_pixels / 4
+            if enclosed or tiny or distance < 2 * params.colour_merge:
+                # Fragments first, smallest and most similar first; the boundary length favours
+                # the neighbour that surrounds the fragment.
+                return -1e6 + area[small] + distance - total / 10.0
+        if not cut and distance < params.colour_merge:
+            return distance
+        # A concave crease without a depth step between regions of one and the same colour is
+        # most often a joint of one object (a drill's handle, a bottle's neck), not two objects.
+        if jump_fraction <= 0.2 and distance < params.crease_colour_merge:
+            return distance
+        return None
+
+    heap: list[tuple[float, int, int, int, int]] = []
+
+    def push(a: int, b: int) -> None:
+        p = priority(a, b)
+        if p is not None:
+            heapq.heappush(heap, (p, a, b, int(version[a]), int(version[b])))
+
+    for a, neighbours in adjacency.items():
+        for b in neighbours:
+            if a < b:
+                push(a, b)
+    while heap:
+        _, a, b, va, vb = heapq.heappop(heap)
+        if parent[a] != a or parent[b] != b or version[a] != va or version[b] != vb:
+            continue  # stale: one side merged or changed since this entry was pushed
+        # Merge b into a: sum statistics, combine boundaries, re-score a's boundaries.
+        parent[b] = a
+        area[a] += area[b]
+        rgb_sum[a] += rgb_sum[b]
+        perimeter[a] += perimeter[b] - 2 * adjacency[a][b][0]
+        version[a] += 1
+        for c, stats in adjacency.pop(b).items():
+            if c == a:
+                continue
+            del adjacency[c][b]
+            if c in adjacency[a]:
+                combined = adjacency[a][c] + stats
+            else:
+                combined = stats.copy()
+            adjacency[a][c] = combined
+            adjacency[c][a] = combined
+        del adjacency[a][b]
+        for c in list(adjacency[a]):
+            push(a, c)
+
+    roots = np.array([find(i) for i in range(count + 1)])
+    _, compact = np.unique(roots, return_inverse=True)
+    # Label 0 is its own root and the smallest, so it stays 0.
+    return compact.astype(np.int32)[labels]
+
+
+def _bridge_occlusions(
+    labels: np.ndarray,
+    points: np.ndarray,
+    valid: np.ndarray,
+    rgb: np.ndarray,
+    focal_px: float,
+    gap_px: int,
+    params: TabletopParams,
+) -> np.ndarray:
+    """Join the pieces of an object that a nearer object cuts in two.
+
+    A fork lying across a box leaves two box regions that touch nowhere. Two regions that do
+    not touch are one object when their colours are alike, they come within ``gap_px`` of each
+    other in the image, what lies on the way between them is another object in front of them
+    (or has no depth) rather than visible table, and their ends facing each other are close in
+    3D (about the gap seen at their depth, plus 1.5 cm).
+    """
+    count = int(labels.max())
+    if count < 2 or gap_px < 1:
+        return labels
+    height_px, width_px = labels.shape
+    flat = labels.ravel()
+    area = np.bincount(flat, minlength=count + 1).astype(np.float64)
+    mean_rgb = np.stack(
+        [np.bincount(flat, weights=rgb[..., c].ravel().astype(np.float64), minlength=count + 1) for c in range(3)], 1
+    ) / np.maximum(area, 1)[:, None]
+    boxes = ndimage.find_objects(labels)
+    touching = set()
+    for first, second in ((np.s_[:, :-1], np.s_[:, 1:]), (np.s_[:-1, :], np.s_[1:, :])):
+        la, lb = labels[first], labels[second]
+        across = (la != lb) & (la > 0) & (lb > 0)
+        touching.update(zip(np.minimum(la[across], lb[across]).tolist(), np.maximum(la[across], lb[across]).tolist()))
+
+    parent = list(range(count + 1))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    def distance_to(region: np.ndarray) -> np.ndarray:
+        return cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, 5)
+
+    for a in range(1, count + 1):
+        for b in range(a + 1, count + 1):
+            box_a, box_b = boxes[a - 1], boxes[b - 1]
+            if box_a is None or box_b is None or (a, b) in touching or find(a) == find(b):
+                continue
+            # The window where the two regions and the way between them lie.
+            v0, v1 = min(box_a[0].start, box_b[0].start), max(box_a[0].stop, box_b[0].stop)
+            u0, u1 = min(box_a[1].start, box_b[1].start), max(box_a[1].stop, box_b[1].stop)
+            apart_v = max(box_a[0].start, box_b[0].start) - min(box_a[0].stop, box_b[0].stop)
+            apart_u = max(box_a[1].start, box_b[1].start) - min(box_a[1].stop, box_b[1].stop)
+            if max(apart_v, apart_u) > gap_px:
+                continue
+            if colour_distance(mean_rgb[a], mean_rgb[b]) >= params.colour_merge:
+                continue
+            window = (slice(max(0, v0 - 2), min(height_px, v1 + 2)), slice(max(0, u0 - 2), min(width_px, u1 + 2)))
+            local = labels[window]
+            in_a, in_b = local == a, local == b
+            to_a, to_b = distance_to(in_a), distance_to(in_b)
+            nearest = float(to_a[in_b].min())
+            if nearest > gap_px:
+                continue
+            # The way between: pixels on (nearly) shortest paths from one region to the other.
+            between = (to_a + to_b <= nearest + max(2.0, 0.25 * nearest)) & ~in_a & ~in_b
+            local_valid = valid[window]
+            seen_table = between & (local == 0) & local_valid
+            if nearest > 3 and seen_table.sum() > 0.2 * max(1, between.sum()):
+                continue  # table shows between them: two objects side by side (a crack of a
+                # pixel or two is an edge artefact: mixed pixels, a thin part below the threshold)
+            # The ends facing each other, and where each would continue behind the occluder.
+            end_a = in_a & local_valid & (to_b <= nearest + gap_px / 2)
+            end_b = in_b & local_valid & (to_a <= nearest + gap_px / 2)
+            if end_a.sum() < 5 or end_b.sum() < 5:
+                continue
+            point_a = np.median(points[window][end_a], axis=0)
+            point_b = np.median(points[window][end_b], axis=0)
+            depth = 0.5 * (point_a[2] + point_b[2])
+            if np.linalg.norm(point_a - point_b) > 1.5 * (nearest + gap_px) * depth / focal_px + 0.015:
+                continue
+            occluder = between & (local > 0) & local_valid
+            if occluder.any() and np.median(points[window][occluder][:, 2]) > max(point_a[2], point_b[2]) + 0.005:
+                continue  # what lies between is behind them, so it cannot have cut one object in two
+            parent[find(b)] = find(a)
+    roots = np.array([find(i) for i in range(count + 1)])
+    _, compact = np.unique(roots, return_inverse=True)
+    return compact.astype(np.int32)[labels]
+
+
+def _drop_weak_regions(
+    labels: np.ndarray,
+    height: np.ndarray | None,
+    unlike_table: np.ndarray,
+    within_table: np.ndarray,
+    params: TabletopParams,
+    *,
+    min_pixels: int,
+) -> np.ndarray:
+    """Relabel 1..K keeping regions with at least ``min_pixels`` that stand mostly over the table
+    and rise ``min_object_height`` above it (flat specks of table noise do not) or, flat,
+    mostly differ from the table's colour (twice the pixels needed: colour alone is weaker
+    evidence)."""
+    count = int(labels.max())
+    if count == 0:
+        return labels
+    area = np.bincount(labels.ravel(), minlength=count + 1)
+    keep = area >= max(1, min_pixels)
+    keep[0] = False
+    if height is not None:
+        tall = np.asarray(ndimage.maximum(height, labels, index=np.arange(count + 1))) >= params.min_object_height
+        coloured = np.bincount(labels.ravel(), weights=unlike_table.ravel().astype(np.float64), minlength=count + 1)
+        flat_object = (coloured >= 0.6 * area) & (area >= 2 * min_pixels)
+        over = np.bincount(labels.ravel(), weights=within_table.ravel().astype(np.float64), minlength=count + 1)
+        keep &= (tall | flat_object) & (over >= 0.5 * area)
+    relabel = np.zeros(count + 1, np.int32)
+    relabel[keep] = np.arange(1, keep.sum() + 1, dtype=np.int32)
+    return relabel[labels]
+
+
+# ------------------------------------------------------------------------------- completion
+
+
+def _complete_masks(
+    labels: np.ndarray,
+    valid: np.ndarray,
+    table_pixels: np.ndarray,
+    rgb: np.ndarray,
+    params: TabletopParams,
+) -> np.ndarray:
+    """Grow object labels into pixels without depth and into the object's lowest millimetres.
+
+    Candidates are unlabelled pixels within ``fill_radius`` of an object that have no depth or
+    lie at table height. Each takes its nearest object's label when its colour is closer to the
+    colour of that object nearby than to the colour of the table nearby (both as local means,
+    so a textured object or a lit table still compare like with like).
+    """
+    radius = params.fill_radius
+    if radius == 0:
+        return labels
+    distance, (iv, iu) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+    reachable = (labels == 0) & (distance <= radius)
+    candidates = reachable & (~valid | table_pixels)
+    if not candidates.any():
+        return labels
+    rgb = rgb.astype(np.float32)
+    window = (4 * radius + 1, 4 * radius + 1)
+
+    def local_mean(where: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        w = where.astype(np.float32)
+        n = cv2.boxFilter(w, -1, window, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        s = cv2.boxFilter(rgb * w[..., None], -1, window, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        return s / np.maximum(n, 1.0)[..., None], n
+
+    object_colour, _ = local_mean(labels > 0)
+    # Table colour from table pixels not right at an object (those may be its bottom strip).
+    table_colour, table_count = local_mean(table_pixels & ~reachable)
+    cv, cu = np.nonzero(candidates)
+    nv, nu = iv[cv, cu], iu[cv, cu]  # each candidate's nearest object pixel
+    colour = rgb[cv, cu]
+    to_object = colour_distance(colour, object_colour[nv, nu])  # that object's colour around there
+    to_table = np.where(table_count[cv, cu] > 0, colour_distance(colour, table_colour[cv, cu]), np.inf)
+    take = (to_object < to_table) & (to_object < 3 * params.colour_merge)
+    grown = labels.copy()
+    grown[cv[take], cu[take]] = labels[nv[take], nu[take]]
+    # Keep only pixels connected to their object through taken pixels: a lone pixel of object
+    # colour across a strip of table stays table.
+    connected = _components(grown > 0, min_pixels=1)
+    owned = np.zeros(int(connected.max()) + 1, bool)
+    owned[np.unique(connected[labels > 0])] = True
+    grown[(grown > 0) & ~owned[connected]] = 0
+    return grown
+
+
+# ------------------------------------------------------------------------------- description
+
+_COLOUR_NAMES = ("red", "orange", "yellow", "green", "blue", "purple", "pink", "brown", "white", "grey", "black")
+
+
+def colour_names_of_pixels(rgb: np.ndarray) -> np.ndarray:
+    """``(N,)`` indices into the basic colour names for ``(N, 3)`` uint8 RGB pixels (HSV rules)."""
+    hsv = cv2.cvtColor(np.asarray(rgb, np.uint8).reshape(-1, 1, 3), cv2.COLOR_RGB2HSV_FULL).reshape(-1, 3)
+    hue = hsv[:, 0].astype(np.float32) * (360.0 / 256.0)
+    sat = hsv[:, 1].astype(np.float32) / 255.0
+    val = hsv[:, 2].astype(np.float32) / 255.0
+    index = np.full(len(hsv), _COLOUR_NAMES.index("grey"))
+    chromatic = sat >= 0.25
+    by_hue = np.select(
+        [hue < 12, hue < 40, hue < 70, hue < 165, hue < 255, hue < 290, hue < 340],
+        [0, 1, 2, 3, 4, 5, 6],
+        default=0,
+    )
+    index[chromatic] = by_hue[chromatic]
+    # Dark or desaturated orange/red/yellow reads as brown (wood, cardboard, chocolate).
+    brownish = chromatic & (hue >= 8) & (hue < 50) & ((val < 0.55) | (sat < 0.45) & (val < 0.8))
+    index[brownish] = _COLOUR_NAMES.index("brown")
+    # Light, weakly saturated red is pink.
+    pinkish = chromatic & ((hue < 12) | (hue >= 340)) & (sat < 0.5) & (val > 0.7)
+    index[pinkish] = _COLOUR_NAMES.index("pink")
+    index[~chromatic & (val > 0.72)] = _COLOUR_NAMES.index("white")
+    index[val < 0.18] = _COLOUR_NAMES.index("black")
+    return index
+
+
+def dominant_colour(rgb_pixels: np.ndarray) -> str:
+    """The most frequent basic colour name of ``(N, 3)`` uint8 pixels.
+
+    Shaded pixels are darker versions of lit ones; votes are weighted by brightness so the
+    lit faces decide, and near-black pixels win only where they are the large majority.
+    """
+    pixels = np.asarray(rgb_pixels, np.uint8).reshape(-1, 3)
+    if len(pixels) == 0:
+        return "grey"
+    names = colour_names_of_pixels(pixels)
+    weight = 0.2 + pixels.max(axis=1).astype(np.float64) / 255.0
+    votes = np.bincount(names, weights=weight, minlength=len(_COLOUR_NAMES))
+    return _COLOUR_NAMES[int(np.argmax(votes))]
+
+
+def shape_name(points: np.ndarray, normals: np.ndarray, plane: np.ndarray | None) -> tuple[str, np.ndarray]:
+    """A rough shape name for an object's visible ``(N, 3)`` points and ``(N, 3)`` unit normals.
+
+    Extents are measured in the table frame (footprint PCA, height above the table) or by 3D
+    PCA without a table. Then: thin and wide is "flat object", one extent 2.5x the others is
+    "elongated object"; otherwise the normals decide: mostly in up to three directions is
+    "box", spread over one great circle (an axis they are all perpendicular to) is
+    "cylinder", spread in two directions is "round object".
+
+    Returns:
+        The name and the ``(3,)`` extents, metres.
+    """
+    if len(points) < 20:
+        return "object", np.zeros(3)
+    if plane is not None:
+        up = plane[:3]
+        heights = points @ up + plane[3]
+        flat = points - np.outer(points @ up, up)
+        centred = flat - flat.mean(axis=0)
+        _, _, vt = np.linalg.svd(centred, full_matrices=False)
+        along = centred @ vt[:2].T
+        lo, hi = np.percentile(along, [2, 98], axis=0)
+        footprint = np.sort(hi - lo)[::-1]
+        extent = np.array([footprint[0], footprint[1], np.percentile(heights, 98)])
+    else:
+        centred = points - points.mean(axis=0)
+        _, _, vt = np.linalg.svd(centred, full_matrices=False)
+        lo, hi = np.percentile(centred @ vt.T, [2, 98], axis=0)
+        extent = np.sort(hi - lo)[::-1]
+    dims = np.sort(extent)[::-1]
+    if plane is not None and extent[2] < 0.35 * extent[0] and extent[2] < 0.04:
+        return "flat object", extent
+    if dims[0] > 2.5 * dims[1]:
+        return "elongated object", extent
+    usable = np.linalg.norm(normals, axis=1) > 0.5
+    n = normals[usable]
+    if len(n) < 20:
+        return "object", extent
+    # Share of normals within 12 degrees of one of three dominant directions (greedy modes).
+    cos_tol = np.cos(np.radians(12.0))
+    rng_free = n[:: max(1, len(n) // 400)]  # a deterministic subsample keeps this O(N)
+    remaining = np.ones(len(rng_free), bool)
+    covered = 0
+    for _ in range(3):
+        if not remaining.any():
+            break
+        candidates = rng_free[remaining]
+        close = (candidates @ candidates.T) > cos_tol
+        best = int(np.argmax(close.sum(axis=1)))
+        members = (rng_free @ candidates[best]) > cos_tol
+        covered += int((members & remaining).sum())
+        remaining &= ~members
+    if covered / len(rng_free) > 0.75:
+        return "box", extent
+    side = n if plane is None else n[np.abs(n @ plane[:3]) < np.cos(np.radians(25.0))]
+    if len(side) < 20:
+        return "object", extent
+    moments = np.linalg.eigvalsh(side.T @ side / len(side))  # ascending
+    if moments[0] < 0.12 * moments[2]:
+        return "cylinder", extent
+    return "round object", extent
+
+
+def _describe_objects(
+    labels: np.ndarray,
+    core: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray,
+    rgb: np.ndarray,
+    plane: np.ndarray | None,
+    geometric_edges: np.ndarray,
+    min_pixels: int,
+    params: TabletopParams,
+    crop: tuple[slice, slice],
+    image_shape: tuple[int, int],
+) -> list[TabletopObject]:
+    """Name, measure and score each labelled region (labels 1..K of the ``crop`` arrays);
+    masks are returned at the full ``image_shape``."""
+    objects = []
+    pad = 2
+    kernel = np.ones((2 * params.normal_radius + 1,) * 2, np.uint8)
+    for label, box in enumerate(ndimage.find_objects(labels), start=1):
+        if box is None:
+            continue
+        # Work in the object's box (plus a ring for the outline tests).
+        box = (
+            slice(max(0, box[0].start - pad), min(labels.shape[0], box[0].stop + pad)),
+            slice(max(0, box[1].start - pad), min(labels.shape[1], box[1].stop + pad)),
+        )
+        mask = labels[box] == label
+        own = core[box] == label
+        inner = own & cv2.erode(own.astype(np.uint8), kernel).astype(bool)
+        if inner.sum() < 50:
+            inner = own  # a thin sliver: its boundary normals are all there is
+        shape, extent = shape_name(points[box][own].astype(np.float64), normals[box][inner].astype(np.float64), plane)
+        full = np.zeros(image_shape, bool)
+        full[crop][box] = mask
+        objects.append(
+            TabletopObject(
+                mask=full,
+                score=_confidence(mask, labels[box], geometric_edges[box], min_pixels),
+                colour=dominant_colour(rgb[box][mask]),
+                shape=shape,
+                extent=extent,
+            )
+        )
+    return objects
+
+
+def _confidence(mask: np.ndarray, labels: np.ndarray, geometric_edges: np.ndarray, min_pixels: int) -> float:
+    """Confidence in [0, 1] of one object mask.
+
+    Mean of three terms: boundary strength (the share of the outline that is backed by the
+    table, a depth jump or a concave crease rather than only a colour change), size (small
+    regions are more often fragments or noise) and solidity (area over convex hull area: a
+    single object is compact, two objects glued together or a fragment often are not).
+    """
+    area = int(mask.sum())
+    outline = mask & ~cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    ring = cv2.dilate(outline.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~mask
+    other = ring & (labels > 0)
+    strong_neighbour = geometric_edges | cv2.dilate(geometric_edges.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    weak = other & ~strong_neighbour
+    strength = 1.0 - 0.6 * weak.sum() / max(1, ring.sum())
+    size = 1.0 - np.exp(-area / (6.0 * min_pixels))
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    hull_area = cv2.contourArea(cv2.convexHull(np.concatenate(contours))) if contours else 0.0
+    solidity = min(1.0, area / hull_area) if hull_area > 0 else 0.0
+    return float(np.clip((strength + size + solidity) / 3.0, 0.0, 1.0))

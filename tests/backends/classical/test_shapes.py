@@ -1,0 +1,172 @@
+"""The shape-completion building blocks: support frame, free space, voxels, families."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from scenecomplete.backends.classical.generate import ClassicalGenerateConfig
+from scenecomplete.backends.classical.shapes.freespace import free_space_from_depth
+from scenecomplete.backends.classical.shapes.shell import cavity_fraction
+from scenecomplete.backends.classical.shapes.slices import hull_footprint
+from scenecomplete.backends.classical.shapes.superquadric import fit_best_superquadrics
+from scenecomplete.backends.classical.shapes.support import support_frame
+from scenecomplete.backends.classical.shapes.symmetry import mirror, score_planes
+from scenecomplete.backends.classical.shapes.volume import VoxelGrid, finish_occupancy, occupancy_to_mesh
+from scenecomplete.model import CameraIntrinsics
+from tests.backends.classical.tabletop_scenes import Primitive, render
+from tests.backends.classical.test_generate import EYE_45, TARGET, request_for, truth_in_camera, volume_iou
+
+CAMERA = CameraIntrinsics(fx=100.0, fy=100.0, cx=31.5, cy=23.5, width=64, height=48)
+BOX = Primitive("box", (0.08, 0.05, 0.06), (0.0, 0.0), (200, 30, 30), "red", yaw_deg=30.0)
+
+
+@pytest.fixture(scope="module")
+def box_observation():
+    scene = render([BOX], np.random.default_rng(5), eye=EYE_45, target=TARGET)
+    return ClassicalGenerateConfig().build().observe(request_for(scene))
+
+
+# ---------------------------------------------------------------------------- support frame
+
+
+def test_support_frame_stands_on_the_table_facing_away_from_the_camera():
+    plane = np.array([0.0, -np.sqrt(0.5), -np.sqrt(0.5), 0.5])  # seen at 45 degrees
+    points = np.array([[0.0, 0.1, 0.6], [0.02, 0.08, 0.62], [-0.01, 0.09, 0.61]])
+    frame = support_frame(points, plane)
+    r = frame.rotation
+    assert np.allclose(r.T @ r, np.eye(3)) and np.isclose(np.linalg.det(r), 1.0)
+    assert np.allclose(r[:, 2], plane[:3])
+    assert abs(frame.origin @ plane[:3] + plane[3]) < 1e-9
+    assert frame.camera_center[0] < 0 and frame.camera_center[2] > 0
+    assert np.allclose(frame.to_camera(frame.to_local(points)), points)
+    assert np.allclose(frame.to_local(points)[:, 2], points @ plane[:3] + plane[3])
+
+
+def test_support_frame_without_a_table_uses_the_image_up():
+    frame = support_frame(np.array([[0.0, 0.0, 1.0], [0.0, 0.05, 1.0]]), None)
+    assert not frame.has_table
+    assert np.allclose(frame.rotation[:, 2], [0.0, -1.0, 0.0])
+    assert frame.to_local(np.array([[0.0, 0.05, 1.0]]))[0, 2] == pytest.approx(0.0, abs=1e-3)
+
+
+# ---------------------------------------------------------------------------- free space
+
+
+def test_free_space_is_in_front_of_the_seen_surface_only():
+    depth = np.full(CAMERA.shape, 1.0, np.float32)
+    free = free_space_from_depth(depth, CAMERA, margin=0.01)
+    on_axis = np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.995], [0.0, 0.0, 1.2]])
+    assert free.is_free(on_axis).tolist() == [True, False, False]
+    outside = np.array([[5.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    assert not free.is_free(outside).any()
+    assert np.isnan(free.gap(outside)).all()
+
+
+def test_free_space_fills_dropouts_with_the_background_but_not_inside_objects():
+    depth = np.full(CAMERA.shape, 1.0, np.float32)
+    depth[22:26, 30:34] = 0.0  # a small hole
+    point = np.array([[0.0, 0.0, 0.5]])  # projects into the hole
+    assert free_space_from_depth(depth, CAMERA).is_free(point).all()
+    masks = np.zeros((1, *CAMERA.shape), bool)
+    masks[0, 18:30, 26:38] = True
+    assert not free_space_from_depth(depth, CAMERA, masks).is_free(point).any()
+
+
+def test_free_space_keeps_silhouettes():
+    depth = np.full(CAMERA.shape, 1.0, np.float32)
+    depth[:, 32:] = 0.5  # a near wall on the right half
+    free = free_space_from_depth(depth, CAMERA, margin=0.005)
+    # A point one pixel left of the near wall's silhouette, a little behind that wall: the ray
+    # there reached the far wall, but the silhouette pixel stands in for it, so not free.
+    x = (31 - CAMERA.cx) * 0.52 / CAMERA.fx
+    assert not free.is_free(np.array([[x, 0.0, 0.52]])).any()
+    x = (20 - CAMERA.cx) * 0.52 / CAMERA.fx
+    assert free.is_free(np.array([[x, 0.0, 0.52]])).all()  # far from the silhouette it is
+
+
+# ---------------------------------------------------------------------------- voxels
+
+
+def test_hull_footprint_covers_the_hull():
+    grid = VoxelGrid(origin=np.array([-0.05, -0.05, 0.0025]), voxel=0.005, shape=(21, 21, 4))
+    square = np.array([[-0.02, -0.02], [0.02, -0.02], [0.02, 0.02], [-0.02, 0.02]])
+    cells = hull_footprint(square, grid)
+    assert cells.sum() == pytest.approx(81, abs=10)  # 9 x 9 centres in a 4 cm square
+    assert cells[10, 10] and not cells[0, 0]
+
+
+def test_occupancy_mesh_is_closed_and_metric(box_observation):
+    grid = box_observation.grid
+    occupancy = np.zeros(grid.shape, bool)
+    occupancy[4:14, 4:14, 0:10] = True
+    mesh = occupancy_to_mesh(occupancy, box_observation)
+    assert mesh.is_watertight
+    assert mesh.volume == pytest.approx(occupancy.sum() * grid.voxel**3, rel=0.15)
+
+
+def test_finishing_carves_free_space_and_keeps_the_observed_surface(box_observation):
+    obs = box_observation
+    everything = np.ones(obs.grid.shape, bool)
+    finished = finish_occupancy(everything, obs)
+    assert not (finished & obs.free & ~obs.observed).any()
+    assert finished[obs.observed].all()
+
+
+def test_finishing_respects_the_floor(box_observation):
+    obs = box_observation
+    raised = type(obs)(**{**obs.__dict__, "floor": np.full(obs.grid.shape[:2], 0.03)})
+    finished = finish_occupancy(np.ones(obs.grid.shape, bool), raised)
+    _, _, zs = obs.grid.axes()
+    assert not (finished[:, :, zs < 0.03] & ~obs.observed[:, :, zs < 0.03]).any()
+
+
+# ---------------------------------------------------------------------------- families
+
+
+def test_superquadric_recovers_the_box(box_observation):
+    best = fit_best_superquadrics(box_observation)[0]
+    # Semi-axes in some order: the 8 x 5 cm footprint and the 6 cm height.
+    horizontal = sorted(best.semi_axes[:2] if best.mode == "upright" else best.semi_axes[1:])
+    assert horizontal == pytest.approx([0.025, 0.04], abs=0.006)
+    assert max(best.exponents) < 0.5  # box-like, not an ellipsoid
+
+
+def test_mirror_is_an_involution_and_the_box_has_a_clean_symmetry_plane(box_observation):
+    points = box_observation.points
+    normal = np.array([0.6, 0.8])
+    assert np.allclose(mirror(mirror(points, normal, 0.01), normal, 0.01), points)
+    best = score_planes(box_observation)[0]
+    assert best.violation < 0.1 and best.agreement > 0.3
+
+
+def test_cavity_is_found_in_a_cup_and_not_in_a_box(box_observation):
+    assert cavity_fraction(box_observation) < 0.02
+    outer = trimesh.creation.cylinder(radius=0.045, height=0.09, sections=48)
+    inner = trimesh.creation.cylinder(radius=0.04, height=0.09, sections=48)
+    inner.apply_translation([0, 0, 0.006])
+    cup = trimesh.boolean.difference([outer, inner], engine="manifold")
+    cup.apply_translation([0, 0, 0.045])
+    eye = (0.0, -0.3, 0.52)  # 60 degrees: looking into the cup
+    scene = render([], np.random.default_rng(6), eye=eye, target=TARGET, extra_meshes=[(cup, (40, 160, 60))])
+    bare = render([], np.random.default_rng(6), eye=eye, target=TARGET, noise=False)
+    exact = render([], np.random.default_rng(6), eye=eye, target=TARGET, extra_meshes=[(cup, (40, 160, 60))], noise=False)
+    mask = np.abs(exact.frame.depth - bare.frame.depth) > 0.002
+    cup_scene = type(scene)(frame=scene.frame, masks=mask[None], table_plane=scene.table_plane, objects=[])
+    given = request_for(cup_scene)
+    generator = ClassicalGenerateConfig().build()
+    assert cavity_fraction(generator.observe(given)) > 0.09
+    from tests.backends.classical.test_generate import world_to_camera
+
+    truth = cup.copy().apply_transform(world_to_camera(eye, TARGET))
+    shell = generator.generate(given, seed=0).mesh  # auto: a vessel gets a shell
+    solid = ClassicalGenerateConfig(families=("superquadric",)).build().generate(given, seed=0).mesh
+    assert shell.is_watertight
+    assert volume_iou(shell, truth) > volume_iou(solid, truth) + 0.1
+
+
+def test_auto_family_matches_truth_better_than_the_hull_on_a_box(box_observation):
+    scene = render([BOX], np.random.default_rng(5), eye=EYE_45, target=TARGET)
+    mesh = ClassicalGenerateConfig().build().generate(request_for(scene), seed=0).mesh
+    assert volume_iou(mesh, truth_in_camera(BOX)) > 0.75
