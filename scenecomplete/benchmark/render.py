@@ -227,12 +227,15 @@ class SceneRaycaster:
         return masks
 
 
-def table_texture(points_world: np.ndarray, seed: int = 0) -> np.ndarray:
+def table_texture(points_world: np.ndarray, seed: int = 0, footprint_m: np.ndarray | float = 0.0) -> np.ndarray:
     """A grey, wood-grain-like albedo in ``[0, 1]`` for table points.
 
     Args:
         points_world: ``(..., 3)`` points on the table, metres (only x and y are used).
         seed: picks the grain's orientation and phase, so different scenes get different tables.
+        footprint_m: ``(...)`` or scalar size of the pixel on the table; pattern frequencies the
+            pixel cannot resolve are faded out (a Gaussian pre-filter), so distant, grazing
+            table regions show a smooth grey instead of moire.
 
     Returns:
         ``(...,)`` float64 albedo around 0.55.
@@ -243,17 +246,27 @@ def table_texture(points_world: np.ndarray, seed: int = 0) -> np.ndarray:
     x, y = points_world[..., 0], points_world[..., 1]
     along = np.cos(angle) * x + np.sin(angle) * y
     across = -np.sin(angle) * x + np.cos(angle) * y
+    sigma = 0.5 * np.asarray(footprint_m, dtype=np.float64)
+
+    def fade(frequency_per_m: float) -> np.ndarray:
+        return np.exp(-2.0 * (np.pi * sigma * frequency_per_m) ** 2)
+
     # Fine grain across the boards, slowly wavering, plus plank seams every 15 cm.
     grain = np.sin(2 * np.pi * (across * 90.0 + 0.8 * np.sin(2 * np.pi * along * 2.0 + phases[0])) + phases[1])
     blotch = np.sin(2 * np.pi * along * 3.3 + phases[2]) * np.sin(2 * np.pi * across * 2.1)
     seam = np.abs(((across / 0.15) % 1.0) - 0.5) > 0.485
-    albedo = 0.55 + 0.05 * grain + 0.04 * blotch - 0.15 * seam
+    # A seam is a 4.5 mm dark line (3% of a plank).
+    seam_resolved = fade(1.0 / 0.0045)
+    albedo = 0.55 + 0.05 * grain * fade(90.0) + 0.04 * blotch - 0.15 * seam_resolved * seam
+    # Where a seam cannot be resolved, its average darkening (0.15 over 3% of the width) stays.
+    albedo = albedo - (1.0 - seam_resolved) * 0.15 * 0.03
     return np.clip(albedo, 0.0, 1.0)
 
 
 def shade(
     hits: RayHits,
     object_colours: Sequence[tuple[int, int, int]],
+    intrinsics: CameraIntrinsics,
     light_direction_camera: np.ndarray = (-0.3, -0.6, -1.0),
     ambient: float = 0.35,
     table_seed: int = 0,
@@ -264,6 +277,7 @@ def shade(
     Args:
         hits: the ray-cast result.
         object_colours: base RGB (0-255) of each object index.
+        intrinsics: the camera of ``hits`` (for the table texture's pixel footprint).
         light_direction_camera: direction *towards* the light in the camera frame (normalised
             here); the default light is above and slightly left of the camera.
         ambient: fraction of the base colour seen with no direct light.
@@ -278,7 +292,12 @@ def shade(
     image[:] = np.asarray(background_rgb, dtype=np.float64)
     on_table = hits.instance == TABLE
     if on_table.any():
-        albedo = table_texture(hits.points_world[on_table], seed=table_seed)
+        # Pixel size on the table: range / focal length, stretched by the viewing angle.
+        rays = pixel_rays(intrinsics)[on_table]
+        ray_length = np.linalg.norm(rays, axis=1)
+        cosine = np.abs(np.sum(rays * hits.normals[on_table], axis=1)) / ray_length
+        footprint = hits.depth[on_table] * ray_length / intrinsics.fx / np.maximum(cosine, 0.05)
+        albedo = table_texture(hits.points_world[on_table], seed=table_seed, footprint_m=footprint)
         image[on_table] = (albedo * intensity[on_table] * 255.0)[:, None] * np.array([1.0, 0.98, 0.95])
     for index, colour in enumerate(object_colours):
         where = hits.instance == index
@@ -338,7 +357,7 @@ def render_scene(
     if len(object_colours) != raycaster.object_count:
         raise ValueError(f"{len(object_colours)} colours for {raycaster.object_count} objects")
     hits = raycaster.cast(camera_to_world, intrinsics)
-    rgb = shade(hits, object_colours, light_direction_camera, ambient, table_seed)
+    rgb = shade(hits, object_colours, intrinsics, light_direction_camera, ambient, table_seed)
     count = raycaster.object_count
     visible = hits.instance[None, :, :] == np.arange(count, dtype=np.int16)[:, None, None]
     amodal = raycaster.amodal_masks(camera_to_world, intrinsics)

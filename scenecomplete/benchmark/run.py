@@ -24,7 +24,7 @@ from scenecomplete.datasets.io import join_url
 from scenecomplete.evaluation import MetricsConfig, scene_metrics
 from scenecomplete.model import SceneSample
 
-DEFAULT_SET_VERSION = "v1"
+DEFAULT_SET_VERSION = "v2"
 
 
 def default_set_root() -> Path:

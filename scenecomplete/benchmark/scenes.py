@@ -19,19 +19,26 @@
      centre of mass (a few degrees, halving the step when it rocks back) and dropped again,
      which makes objects lean on, or lie across, others and the table;
    * it is rejected if the tilt from its stable pose exceeds 60 degrees, if it does not come
-     to rest within 30 steps, if it leaves the table or the clutter radius, or if it
-     penetrates another object by more than 1 mm (signed distances of probe points in both
-     directions, Open3D).
+     to rest within 30 steps, if it leaves the table or the clutter radius, if it would rest
+     on an object that itself rests on another (at most two levels: no towers that bury what
+     is under them), or if it penetrates another object by more than 1 mm (probe points of
+     each inside the other: Open3D ray-parity occupancy, then the distance of those inside).
+     After 10 rejected candidates the next model of the shuffled pool is tried instead.
 
    Sliding and friction are not modelled (contacts are assumed to hold), so a rest state means
    static equilibrium with high friction. Placement offsets are drawn so that objects touch
    (the XY hulls just meet), overlap (the newcomer lands on and leans against the other) or
-   stack, which packs them so that they occlude each other.
+   stack, which packs them so that they occlude each other. Probes are vertices and edge
+   midpoints, so contacts are exact at those points and penetration between them stays below
+   the mesh resolution (measured: none above 0.01 mm on 20k surface samples per object over
+   the 20 default scenes).
 3. **Camera.** Looking at the centre of the clutter from elevation 30-80 degrees (uniform) and
    distance 0.4-0.9 m (uniform, raised where needed so the clutter's bounding sphere fits in
    the view), with a small roll, as a wrist camera would. The azimuth is the one of six evenly
    spaced candidates (random offset) whose low-resolution render hides the most of the objects
-   on average while each keeps at least 15% visible. Intrinsics are the D435 colour camera's at
+   on average while each keeps at least 15% visible. When no azimuth gives that, the layout
+   is redrawn (up to three layouts, derived seeds; the one whose least visible object is
+   most visible is kept). Intrinsics are the D435 colour camera's at
    640x480 (``fx = fy = 615``, principal point at the centre), scaled for other resolutions
    (1280x720: ``fx = 922.5``).
 4. **Rendering** (:mod:`scenecomplete.benchmark.render`): exact depth, instance ids, visible and
@@ -41,6 +48,11 @@
 
 Every random draw comes from generators seeded by ``(seed, stage)``, so changing the camera or
 noise settings does not move the objects.
+
+Measured (2-core VM shared with other jobs, load average 3-6; mesh cache warm): 640x480 with 5
+objects takes 1.6-2.2 s per scene on average (placement ~1.0 s, camera choice 0.15-0.3 s,
+render 0.35-0.55 s, noise 0.1-0.2 s), at most 4.9 s; the 20 default scenes (3-8 objects,
+110 in all) are generated and written as BOP in about 80 s.
 
 :func:`write_scene_bop` and :func:`write_benchmark_set` store scenes as a BOP dataset (one BOP
 scene folder per generated scene, image 0), plus a ``scenecomplete_benchmark.json`` per scene
@@ -55,14 +67,20 @@ import json
 import math
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import trimesh
 
 from scenecomplete.benchmark.noise import DepthNoiseParams, apply_depth_noise
-from scenecomplete.benchmark.render import PALETTE, SceneRaycaster, corner_normals, render_scene, visible_fractions
+from scenecomplete.benchmark.render import (
+    PALETTE,
+    SceneRaycaster,
+    corner_normals,
+    render_scene,
+    visible_fractions,
+)
 from scenecomplete.benchmark.ycb import (
     load_ycb_model,
     ycb_category,
@@ -72,7 +90,14 @@ from scenecomplete.benchmark.ycb import (
     ycb_object_names,
     ycb_stable_poses,
 )
-from scenecomplete.model import CameraIntrinsics, GroundTruth, GroundTruthObject, Pose, RGBDFrame, SceneSample
+from scenecomplete.model import (
+    CameraIntrinsics,
+    GroundTruth,
+    GroundTruthObject,
+    Pose,
+    RGBDFrame,
+    SceneSample,
+)
 
 DEFAULT_SEEDS: tuple[int, ...] = tuple(range(20))
 """Seeds of the default benchmark set: 20 scenes."""
@@ -452,6 +477,9 @@ def _body(name: str) -> _Body:
     scene.add_triangles(
         o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32))
     )
+    # The scene builds its BVH on the first query; do it now, so threads that share this cached
+    # body only ever read it.
+    scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 1, 0, 0, -1]], dtype=np.float32)))
     return _Body(
         name=name,
         mesh=mesh,
@@ -738,7 +766,7 @@ def _default_pool(config: SceneConfig) -> tuple[str, ...]:
     return tuple(name for name in ycb_object_names() if _model_extent(name) <= config.max_model_extent_m)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _model_extent(name: str) -> float:
     """Longest side of the raw model's bounding box, read straight from the binary STL.
 
@@ -987,6 +1015,8 @@ def generate_scene(
         )
         for index, ((name, transform, supported_by), colour) in enumerate(zip(placements, colours))
     )
+    for array in (rgb, depth, view.depth, view.normals, view.instance, view.visible_masks, view.amodal_masks):
+        array.setflags(write=False)  # ground truth is shared by reference; nobody edits it
     return GeneratedScene(
         seed=seed,
         intrinsics=intrinsics,

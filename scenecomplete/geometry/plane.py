@@ -25,7 +25,8 @@ def _check_points(points: np.ndarray, minimum: int) -> np.ndarray:
 def signed_distance(points: np.ndarray, plane: np.ndarray) -> np.ndarray:
     """``(N,)`` signed distances, metres, of ``(N, 3)`` points to a plane."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    return points @ plane[:3] + plane[3]
+    # einsum, not a BLAS mat-vec: with an inner size of 3, BLAS threads only cost time.
+    return np.einsum("ni,i->n", points, np.asarray(plane[:3], np.float64)) + plane[3]
 
 
 def orient_plane(plane: np.ndarray, viewpoint: np.ndarray | None = None) -> np.ndarray:

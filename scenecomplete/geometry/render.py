@@ -211,28 +211,33 @@ def _cast(
     region: tuple[int, int, int, int] | None,
     camera_from_scene: np.ndarray,
 ) -> dict[str, np.ndarray] | None:
-    """Cast the region's pixel rays (z-unit directions, so ``t_hit`` is z-depth) into the scene."""
+    """Cast the region's pixel rays (z-unit directions, so ``t_hit`` is z-depth) into the scene.
+
+    Returns the hits as ``(h, w, ...)`` arrays over the region, plus the camera-frame ray
+    directions.
+    """
     if region is None:
         return None
     x0, y0, x1, y1 = region
-    v, u = np.mgrid[y0:y1, x0:x1]
-    directions = np.stack(
-        [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones(u.shape)], axis=-1
-    ).reshape(-1, 3)
+    height, width = y1 - y0, x1 - x0
+    directions = np.empty((height, width, 3), np.float32)
+    directions[..., 0] = ((np.arange(x0, x1) - intrinsics.cx) / intrinsics.fx)[None, :]
+    directions[..., 1] = ((np.arange(y0, y1) - intrinsics.cy) / intrinsics.fy)[:, None]
+    directions[..., 2] = 1.0
     # Rays go into the scene's frame; a rotation keeps each direction's length, so the hit
     # parameter is still the camera z-depth.
-    rotation, translation = camera_from_scene[:3, :3], camera_from_scene[:3, 3]
-    origin = -rotation.T @ translation
-    rays = np.empty((len(directions), 6), dtype=np.float32)
+    rotation = camera_from_scene[:3, :3].astype(np.float32)
+    origin = (-camera_from_scene[:3, :3].T @ camera_from_scene[:3, 3]).astype(np.float32)
+    rays = np.empty((height * width, 6), np.float32)
     rays[:, :3] = origin
-    rays[:, 3:] = directions @ rotation
+    rays[:, 3:] = directions.reshape(-1, 3) @ rotation
     found = scene.cast_rays(o3d.core.Tensor(rays))
     return {
-        "t_hit": found["t_hit"].numpy(),
-        "geometry_ids": found["geometry_ids"].numpy(),
-        "primitive_ids": found["primitive_ids"].numpy(),
-        "primitive_uvs": found["primitive_uvs"].numpy(),
-        "primitive_normals": found["primitive_normals"].numpy(),
+        "t_hit": found["t_hit"].numpy().reshape(height, width),
+        "geometry_ids": found["geometry_ids"].numpy().reshape(height, width),
+        "primitive_ids": found["primitive_ids"].numpy().reshape(height, width),
+        "primitive_uvs": found["primitive_uvs"].numpy().reshape(height, width, 2),
+        "primitive_normals": found["primitive_normals"].numpy().reshape(height, width, 3),
         "directions": directions,
     }
 
@@ -252,46 +257,46 @@ def _assemble(
     triangle_ids = np.full((height, width), -1, np.int64)
     instance = np.full((height, width), -1, np.int32)
     shading = np.zeros((height, width), np.float32)
+    mask = np.zeros((height, width), bool)
     rgb = np.empty((height, width, 3), np.uint8)
     rgb[:] = np.asarray(background, dtype=np.uint8)
     colours = [_colour_source(mesh) for mesh in meshes]
     has_colour = tuple(c is not None for c in colours)
-    mask = np.zeros((height, width), bool)
     if hits is None or region is None:
         return RenderResult(depth, normals, mask, triangle_ids, instance, shading, rgb, has_colour)
 
+    # Whole-region array operations (no per-hit gathers): the region is what was cast anyway.
     x0, y0, x1, y1 = region
-    hit = hits["geometry_ids"] != _INVALID
-    hit &= np.isfinite(hits["t_hit"])
-    index = np.nonzero(hit)[0]
-    rows = index // (x1 - x0) + y0
-    cols = index % (x1 - x0) + x0
-    geometry = hits["geometry_ids"][index].astype(np.int32)
-    triangle = hits["primitive_ids"][index].astype(np.int64)
-    direction = hits["directions"][index]
-    normal = hits["primitive_normals"][index].astype(np.float64) @ camera_from_scene_rotation.T
+    window = (slice(y0, y1), slice(x0, x1))
+    hit = (hits["geometry_ids"] != _INVALID) & np.isfinite(hits["t_hit"])
+    direction = hits["directions"]
+    normal = hits["primitive_normals"] @ camera_from_scene_rotation.T.astype(np.float32)
     # Turn normals to face the camera: a viewer can only see a surface from its near side.
-    facing = np.einsum("ij,ij->i", normal, direction)
-    normal[facing > 0] *= -1
-    cosine = np.abs(facing) / np.linalg.norm(direction, axis=1)
+    facing = np.einsum("hwc,hwc->hw", normal, direction)
+    normal *= np.where(facing > 0, -1.0, 1.0).astype(np.float32)[..., None]
+    normal[~hit] = 0.0
+    cosine = np.where(hit, np.abs(facing) / np.sqrt(np.einsum("hwc,hwc->hw", direction, direction)), 0.0)
 
-    depth[rows, cols] = hits["t_hit"][index]
-    mask[rows, cols] = True
-    normals[rows, cols] = normal
-    triangle_ids[rows, cols] = triangle
-    instance[rows, cols] = geometry
-    shading[rows, cols] = cosine
+    mask[window] = hit
+    depth[window] = np.where(hit, hits["t_hit"], 0.0)
+    normals[window] = normal
+    triangle_ids[window] = np.where(hit, hits["primitive_ids"].astype(np.int64), -1)
+    geometry = np.where(hit, hits["geometry_ids"].astype(np.int64), -1).astype(np.int32)
+    instance[window] = geometry
+    shading[window] = cosine
 
-    albedo = np.empty((len(index), 3))
+    albedo = np.empty((y1 - y0, x1 - x0, 3), np.float32)
     albedo[:] = _GREY
-    uvs = hits["primitive_uvs"][index].astype(np.float64)
     for k, source in enumerate(colours):
         if source is None:
             continue
         mine = geometry == k
-        albedo[mine] = _interpolate_colour(meshes[k], source, triangle[mine], uvs[mine])
-    lit = albedo * (ambient + (1.0 - ambient) * cosine)[:, None]
-    rgb[rows, cols] = np.clip(np.round(lit), 0, 255).astype(np.uint8)
+        albedo[mine] = _interpolate_colour(
+            meshes[k], source, hits["primitive_ids"][mine].astype(np.int64), hits["primitive_uvs"][mine].astype(np.float64)
+        )
+    lit = albedo * (ambient + (1.0 - ambient) * cosine)[..., None]
+    region_rgb = rgb[window]
+    region_rgb[hit] = np.clip(np.rint(lit[hit]), 0, 255).astype(np.uint8)
     return RenderResult(depth, normals, mask, triangle_ids, instance, shading, rgb, has_colour)
 
 

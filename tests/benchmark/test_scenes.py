@@ -201,7 +201,7 @@ def test_noisy_depth_is_realistic(scenes):
         assert 0.85 < both.sum() / (exact > 0).sum() < 1.0, "a few returns are missing, most are not"
         assert np.abs(noisy[both] - exact[both]).mean() < 0.005
         assert not np.array_equal(noisy[both], exact[both])
-        assert (scene.instance == NO_SURFACE).sum() == ((exact == 0)).sum()
+        assert (scene.instance == NO_SURFACE).sum() == (exact == 0).sum()
 
 
 def test_to_sample_gives_a_frame_and_ground_truth(scenes):

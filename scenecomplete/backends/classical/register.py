@@ -1,26 +1,36 @@
 """Classical 6-DoF registration of a metric mesh to the object's partial point cloud.
 
-The partial cloud only covers the side of the object the camera saw. So the mesh is never
-matched as a whole: every refinement step aligns the observed points to the mesh surface that is
-**visible from the camera under the current pose** (ray-cast from the camera), and a result is
-judged by how many observed points lie on a camera-facing part of the mesh. The unseen back of
-the mesh can then neither pull the fit nor explain observed points.
+The partial cloud only covers the side of the object the camera saw. So a pose is judged by how
+well the observed points lie on the mesh surface **visible from the camera under that pose**
+(ray-cast from the camera), and the final refinement aligns the points to that visible side
+only: the unseen back of the mesh can neither pull the fit nor explain observed points.
 
 Pipeline (per hypothesis):
 
-1. Starts: the initial pose; the initial pose turned about the table normal through the mesh's
-   centre (objects on a table are mostly confused by a turn about the vertical); the initial pose
-   flipped 180 degrees about each principal axis of the mesh; and the best poses of a global
-   registration (FPFH features, RANSAC over feature correspondences).
-2. Each start is refined by point-to-plane ICP (Open3D, Tukey-robust) against the visible side,
-   with shrinking correspondence distances; the visible side is re-cast at every stage.
-3. The best refined pose wins by fitness, then RMSE, then closeness to the initial pose (so a
-   symmetric object keeps the pose it came with). A result with lower fitness than the initial
-   pose itself is never accepted: the initial pose is returned unchanged instead.
+1. Local starts: the initial pose; the initial pose turned about the table normal through the
+   mesh's centre (objects on a table are mostly confused by a turn about the vertical); the
+   initial pose flipped 180 degrees about each principal axis of the mesh. Each start is first
+   moved so its visible side is centred on the observation.
+2. Coarse stage for every start: point-to-point ICP (Open3D) of a sparse subset of the points
+   against the whole mesh surface. Far from the optimum the current visible side is the wrong
+   part of the mesh, and point-to-plane slides off when the matched surface is one or two planes.
+3. Fine stages for the best few: ICP against the visible side, re-cast at every stage, with
+   shrinking correspondence distances; point-to-plane (Tukey-robust) at the finest ones, with
+   point-to-point as the fallback where point-to-plane is singular and jumps away.
+   When the initial pose already reaches ``good_merit``, it is the only local start.
+4. Only if no local result reaches ``good_merit``: the same for the 24 axis-aligned
+   orientations of the mesh's principal frame and the best poses of a global registration
+   (FPFH features, RANSAC over feature correspondences).
+5. The best pose wins by merit (fitness, less a penalty for visible surface lying where the
+   depth image shows the camera saw empty space), then RMSE, then closeness to the initial pose,
+   so a symmetric object keeps the pose it came with. The unrefined initial pose competes too,
+   and a result with lower fitness than it is never accepted.
 
 RANSAC is implemented here over Open3D's FPFH features rather than with Open3D's own RANSAC,
 because that one draws from a process-global random generator (no per-call seed); here the
 sampler is a local ``numpy`` generator seeded from the config, so a rerun gives the same pose.
+FPFH is weak on the planar faces of boxes (measured: 2-3% of feature correspondences right on a
+box or an L-block), which is why the principal orientations come first in the wider search.
 """
 
 from __future__ import annotations
@@ -49,34 +59,38 @@ class RegistrationError(SceneCompleteError, RuntimeError):
 
 
 class ClassicalRegisterConfig(BackendConfig):
-    """Visible-side ICP from several starts, with FPFH + RANSAC global starts."""
+    """Visible-side ICP from several starts; principal orientations and FPFH + RANSAC when those fail."""
 
     stage: ClassVar[str] = "register"
     name: ClassVar[str] = "classical"
     version: ClassVar[str] = "1"
 
-    voxel_size: float = Field(default=0.004, gt=0.0, description="Voxel size of the observed cloud and the visible-side samples for ICP, metres.")
-    inlier_distance: float = Field(default=0.005, gt=0.0, description="An observed point within this distance of a camera-facing mesh surface is an inlier (fitness, RMSE), metres.")
-    icp_distances: tuple[float, ...] = Field(default=(0.03, 0.012, 0.006), min_length=1, description="Correspondence distances of the ICP stages, coarse to fine, metres.")
-    visible_side_below: float = Field(default=0.015, gt=0.0, description="ICP stages with a correspondence distance at or below this match the camera-visible side of the mesh; coarser stages match the whole surface.")
-    point_to_plane_below: float = Field(default=0.01, gt=0.0, description="ICP stages with a correspondence distance at or below this use point-to-plane (precise near the optimum); coarser stages use point-to-point (wider basin).")
-    icp_iterations: int = Field(default=25, ge=1, description="ICP iterations per stage.")
-    table_turns: int = Field(default=4, ge=1, description="Starts spread evenly in angle about the table normal (1: only the initial pose).")
-    principal_flips: bool = Field(default=True, description="Add starts flipped 180 degrees about each principal axis of the mesh.")
-    global_starts: int = Field(default=2, ge=0, description="Best distinct RANSAC poses used as extra starts (0: no global registration).")
-    wider_below_fitness: float = Field(default=0.95, ge=0.0, le=1.0, description="The wider search (principal orientations, RANSAC) runs only when no refined local start reaches this merit (fitness less the free-space penalty).")
-    principal_orientations: bool = Field(default=True, description="In the wider search, try all 24 axis-aligned orientations of the mesh's principal frame.")
-    ransac_hypotheses: int = Field(default=3000, ge=10, description="RANSAC samples of 3 feature correspondences.")
-    feature_voxel_factor: float = Field(default=2.0, gt=0.0, description="FPFH is computed on clouds downsampled to this many ICP voxels.")
-    fitness_tie: float = Field(default=0.01, ge=0.0, description="Merit (fitness less the free-space penalty) differences up to this count as ties, decided by RMSE.")
+    # Observation and scoring.
+    voxel_size: float = Field(default=0.004, gt=0.0, description="Voxel size of the observed cloud and of the mesh samples ICP matches against, metres.")
+    max_points: int = Field(default=1500, ge=50, description="Observed points kept after voxel downsampling (a regular subset beyond this).")
+    inlier_distance: float = Field(default=0.005, gt=0.0, description="An observed point within this distance of the mesh's visible surface is an inlier (fitness, RMSE), metres.")
+    judge_spacing: float = Field(default=0.002, gt=0.0, description="Spacing of the visible-side samples that fitness and RMSE are measured against, metres.")
     free_space_weight: float = Field(default=1.0, ge=0.0, description="Merit lost per unit share of the mesh's visible surface lying in space the camera saw empty (needs the depth image).")
     free_space_margin: float = Field(default=0.01, ge=0.0, description="A surface point this far in front of the measured depth is in seen-empty space, metres.")
-    rmse_tie: float = Field(default=0.0003, ge=0.0, description="RMSE differences up to this (metres) count as ties, decided by closeness to the initial pose.")
-    judge_spacing: float = Field(default=0.002, gt=0.0, description="Spacing of the visible-side samples that fitness and RMSE are measured against, metres.")
-    refine_best: int = Field(default=3, ge=1, description="Starts per search that go on to the fine ICP stages (best after the coarse stage; the initial one always among the local ones).")
-    coarse_points: int = Field(default=600, ge=10, description="Observed points used by the coarse ICP stage (a regular subset).")
-    max_points: int = Field(default=1500, ge=50, description="Observed points kept (after voxel downsampling) for ICP and scoring.")
+    # Starts.
+    table_turns: int = Field(default=4, ge=1, description="Starts spread evenly in angle about the table normal (1: only the initial pose).")
+    principal_flips: bool = Field(default=True, description="Add starts flipped 180 degrees about each principal axis of the mesh.")
+    good_merit: float = Field(default=0.95, ge=0.0, le=1.0, description="A pose with this merit (fitness less the free-space penalty) explains the observation: an initial pose reaching it is only refined, and the wider search runs only when no local start reaches it.")
+    principal_orientations: bool = Field(default=True, description="In the wider search, try all 24 axis-aligned orientations of the mesh's principal frame.")
+    global_starts: int = Field(default=2, ge=0, description="Best distinct RANSAC poses added to the wider search (0: no global registration).")
+    ransac_hypotheses: int = Field(default=3000, ge=10, description="RANSAC samples of 3 feature correspondences.")
+    feature_voxel_factor: float = Field(default=2.0, gt=0.0, description="FPFH is computed on clouds downsampled to this many ICP voxels.")
     seed: int = Field(default=0, description="Seed of the RANSAC sampler (a local generator; the process state is never touched).")
+    # ICP.
+    icp_distances: tuple[float, ...] = Field(default=(0.03, 0.012, 0.006), min_length=1, description="Correspondence distances of the ICP stages, coarse to fine, metres; the first is the coarse stage every start gets.")
+    icp_iterations: int = Field(default=25, ge=1, description="ICP iterations per stage at most.")
+    coarse_points: int = Field(default=600, ge=10, description="Observed points used by the coarse ICP stage (a regular subset).")
+    refine_best: int = Field(default=3, ge=1, description="Starts per search that go on to the fine ICP stages (best after the coarse stage; the initial one always among the local ones).")
+    visible_side_below: float = Field(default=0.015, gt=0.0, description="ICP stages with a correspondence distance at or below this match the camera-visible side of the mesh; coarser stages match the whole surface.")
+    point_to_plane_below: float = Field(default=0.01, gt=0.0, description="ICP stages with a correspondence distance at or below this use point-to-plane (precise near the optimum); coarser stages use point-to-point (wider basin).")
+    # Choice.
+    fitness_tie: float = Field(default=0.01, ge=0.0, description="Merit (fitness less the free-space penalty) differences up to this count as ties, decided by RMSE.")
+    rmse_tie: float = Field(default=0.0003, ge=0.0, description="RMSE differences up to this (metres) count as ties, decided by closeness to the initial pose.")
 
     def build(self) -> "ClassicalRegistrar":
         return ClassicalRegistrar(self)
@@ -168,10 +182,14 @@ def register_mesh(
             for r in promising
         ]
 
-    refined = search(_starts(initial, mesh, table_plane, config), keep_first=True)
-    # The wider search costs more than the local one; it runs only when no local start
-    # explains the observation.
-    if max(r.merit for r in refined) < config.wider_below_fitness:
+    # An initial pose that already explains the observation is only refined; otherwise the
+    # local starts compete, and the wider search (costlier than all of them) runs only when no
+    # local start explains the observation either.
+    starts = _starts(initial, mesh, table_plane, config)
+    if kept_as_is.merit >= config.good_merit:
+        starts = starts[:1]
+    refined = search(starts, keep_first=True)
+    if max(r.merit for r in refined) < config.good_merit:
         wider = _principal_orientations(initial, mesh) if config.principal_orientations else []
         if config.global_starts > 0:
             wider += [(f"ransac{k}", pose) for k, pose in enumerate(_global_poses(observed, mesh, config))]
@@ -363,7 +381,7 @@ def _refine(
             moved = np.linalg.inv(result.transformation)
             # Point-to-plane is singular when the matched surface is one or two planes (it can
             # slide along them) and Open3D's solver then jumps far away; such a step is refused.
-            if result.fitness > 0 and _pose_distance(moved, pose) < 10 * distance / 0.1 + np.pi / 2:
+            if result.fitness > 0 and _plausible_step(pose, moved, raycaster.vertices.mean(axis=0), distance):
                 pose = moved
                 break
     return pose
@@ -375,7 +393,14 @@ def _estimations(distance: float, config: ClassicalRegisterConfig) -> list:
     if distance > config.point_to_plane_below:
         return [point_to_point]
     return [_reg.TransformationEstimationPointToPlane(_reg.TukeyLoss(k=distance)), point_to_point]
-    return pose
+
+
+def _plausible_step(before: np.ndarray, after: np.ndarray, centre: np.ndarray, distance: float) -> bool:
+    """Whether one ICP stage moved the mesh by a believable amount: its centre by at most five
+    correspondence distances and its orientation by at most 45 degrees."""
+    shift = np.linalg.norm((after[:3, :3] - before[:3, :3]) @ centre + after[:3, 3] - before[:3, 3])
+    cosine = (np.trace(before[:3, :3].T @ after[:3, :3]) - 1.0) / 2.0
+    return bool(shift <= 5 * distance and cosine >= np.cos(np.radians(45.0)))
 
 
 class _Judge:

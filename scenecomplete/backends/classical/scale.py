@@ -8,26 +8,32 @@ to their centroids (:func:`~scenecomplete.stages.shared.scale_from_correspondenc
 Here the descriptor is built from what survives the gap between a real photograph and a flat
 render of an untextured mesh:
 
-- **position in the silhouette**: pixel offset from the silhouette's centroid divided by the
-  silhouette's size (``sqrt(area)``). The observation uses the amodal mask, because the render
-  shows the whole object, occluded parts included; only visible pixels with depth are matched.
+- **position in the silhouette**: where a pixel lies relative to the object's outline, in units
+  of the outline's size (``sqrt(area)``). The observation and the render are brought into one
+  frame by a 2D similarity (scale, shift) fitted to their silhouettes: the amodal mask against
+  the render, leaving out the render's pixels that fall behind a nearer object outside the
+  amodal mask, so an amodal mask that misses the hidden part does not squeeze the render into
+  the visible part. Only visible pixels with depth are matched.
 - **surface orientation**: the camera-frame normal computed from a depth map by the same
   operator on both sides (frame depth, rendered depth), so sensor-noise smoothing treats both
   alike. The render is made at the pixel scale of the observation first (its intrinsics are
-  zoomed so the two silhouettes have the same size), which makes that operator comparable.
+  zoomed by the silhouette scale), which makes that operator comparable.
 - **colour** (only when the mesh carries colours): CIE-Lab chroma ``(a*, b*)``, which a grey
   shading change leaves almost unchanged.
 
 Matches are mutual nearest neighbours in the weighted descriptor space below a distance bound.
-Keypoint descriptors (SIFT, ORB) were tried and rejected: on a flat-coloured render there are
-almost no keypoints to match (see the backend's report).
+Keypoint descriptors were tried and rejected: SIFT with Lowe's ratio test found 0-3 matches per
+object between a frame and a flat-coloured render of the object's own mesh.
+
+A metric shape (the classical generator's, built in the camera frame) keeps scale 1.0 by
+default (``trust_metric``): its scale is known exactly, and an estimate can only add error.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Callable, ClassVar
 
 import cv2
 import numpy as np
@@ -64,8 +70,9 @@ class ClassicalScaleConfig(BackendConfig):
     edge_erosion: int = Field(default=2, ge=0, description="Pixels peeled off the mask edges before sampling (mixed depth at silhouettes).")
     min_matches: int = Field(default=30, ge=3, description="Fewer matches than this is a failed estimate.")
     trim: float = Field(default=0.1, ge=0.0, lt=0.5, description="Fraction of extreme correspondences dropped by the scale estimate.")
+    alignment_iterations: int = Field(default=8, ge=0, description="Occlusion-aware silhouette alignment rounds (0: amodal-mask moments only).")
     max_zoom: float = Field(default=8.0, gt=1.0, description="Largest factor the render's intrinsics may be zoomed by to match the observation's pixel scale.")
-    trust_metric: bool = Field(default=False, description="Return 1.0 for shapes the generator marks metric without estimating (skips render and matching).")
+    trust_metric: bool = Field(default=True, description="Return 1.0 for shapes the generator marks metric without estimating (False: estimate them too, as a check of the generator).")
 
     def build(self) -> "ClassicalScaler":
         return ClassicalScaler(self)
@@ -156,31 +163,47 @@ def match_observation_to_render(
         samples = visible & frame.valid_depth  # a thin object: keep its edge pixels rather than none
     if samples.sum() < 3:
         raise ScaleEstimationError(f"object {request.object_index}: no visible pixels with valid depth")
+    occluders = _occluders(request, visible)
 
     camera_from_mesh = shape.view_pose.as_matrix()
-    rendered = render_mesh(shape.mesh, shape.view_intrinsics, camera_from_mesh)
+    render_intrinsics = shape.view_intrinsics
+    rendered = render_mesh(shape.mesh, render_intrinsics, camera_from_mesh)
     if rendered.mask.sum() < 3:
         raise ScaleEstimationError(f"object {request.object_index}: the mesh is not visible from its default view")
+    zoom, _ = _align_silhouettes(rendered.mask, visible, occluders, amodal, config.alignment_iterations)
     # Zoom the render so the object covers as many pixels as in the observation: then one
     # pixel-sized depth operator means the same thing on both sides.
-    zoom = float(np.sqrt(amodal.sum() / rendered.mask.sum()))
     zoom = float(np.clip(zoom, 1.0 / config.max_zoom, config.max_zoom))
-    render_intrinsics = shape.view_intrinsics
     if abs(zoom - 1.0) > 0.05:
         render_intrinsics = shape.view_intrinsics.scaled(zoom)
         rendered = render_mesh(shape.mesh, render_intrinsics, camera_from_mesh)
         if rendered.mask.sum() < 3:
             raise ScaleEstimationError(f"object {request.object_index}: the zoomed render is empty")
+    scale_2d, shift_2d = _align_silhouettes(rendered.mask, visible, occluders, amodal, config.alignment_iterations)
+
+    # Positions are expressed in the render's silhouette frame; observed pixels get there
+    # through the silhouette alignment.
+    ys, xs = np.nonzero(rendered.mask)
+    centre = np.array([xs.mean(), ys.mean()])
+    size = float(np.sqrt(len(xs)))
+
+    def render_position(pixels: np.ndarray) -> np.ndarray:
+        return (pixels - centre) / size
+
+    def observed_position(pixels: np.ndarray) -> np.ndarray:
+        return ((pixels - shift_2d) / scale_2d - centre) / size
 
     has_colour = rendered.has_colour[0] and config.colour_weight > 0
     observed = _describe(
-        frame.rgb, frame.depth.astype(np.float64), frame.intrinsics, samples, amodal, has_colour, config
+        frame.rgb, frame.depth.astype(np.float64), frame.intrinsics, samples, amodal, observed_position,
+        size * scale_2d, has_colour, config,
     )
     render_samples = _erode(rendered.mask, config.edge_erosion)
     if render_samples.sum() < config.min_matches:
         render_samples = rendered.mask
     generated = _describe(
-        rendered.rgb, rendered.depth.astype(np.float64), render_intrinsics, render_samples, rendered.mask, has_colour, config
+        rendered.rgb, rendered.depth.astype(np.float64), render_intrinsics, render_samples, rendered.mask,
+        render_position, size, has_colour, config,
     )
 
     obs_index, gen_index = _mutual_nearest(observed.descriptors, generated.descriptors, config.max_descriptor_distance)
@@ -195,21 +218,79 @@ def match_observation_to_render(
     return observed_points, generated_points
 
 
+def _occluders(request: GenerationInput, visible: np.ndarray) -> np.ndarray:
+    """``(H, W)`` bool: pixels where something nearer than the object may hide part of it.
+
+    Those are the other objects' pixels measured nearer than the far side of this object's
+    visible surface (its 95th-percentile depth), and the pixels just outside the image (the
+    caller treats out-of-image as hidden too).
+    """
+    context = request.context
+    depth = context.frame.depth
+    own = depth[visible & context.frame.valid_depth]
+    far = float(np.quantile(own, 0.95)) if own.size else np.inf
+    others = np.zeros_like(visible)
+    for k, mask in enumerate(context.masks):
+        if k != request.object_index:
+            others |= mask.astype(bool)
+    nearer = context.frame.valid_depth & (depth < far)
+    return others & nearer
+
+
+def _align_silhouettes(
+    render_mask: np.ndarray, visible: np.ndarray, occluders: np.ndarray, amodal: np.ndarray, iterations: int
+) -> tuple[float, np.ndarray]:
+    """The 2D similarity ``p = s q + t`` taking render pixels ``q`` onto observed pixels ``p``.
+
+    Starts from the moments of the amodal mask (its area and centroid against the render's),
+    then repeatedly matches them with the moments of the render pixels that land in the image
+    and not on an occluder outside the amodal mask: when the amodal mask is too small (an
+    inpainter that did not complete an occluded object), the render's part hidden behind the
+    occluder is left out instead of squeezing the whole render into the visible part.
+    """
+    ys, xs = np.nonzero(render_mask)
+    rendered = np.stack([xs, ys], axis=1).astype(np.float64)
+    ay, ax = np.nonzero(amodal)
+    target_centre = np.array([ax.mean(), ay.mean()])
+    scale = float(np.sqrt(len(ax) / len(rendered)))
+    shift = target_centre - scale * rendered.mean(axis=0)
+    excused = occluders & ~amodal
+    height, width = amodal.shape
+    for _ in range(iterations):
+        landed = np.rint(rendered * scale + shift).astype(np.int64)
+        inside = (landed[:, 0] >= 0) & (landed[:, 0] < width) & (landed[:, 1] >= 0) & (landed[:, 1] < height)
+        seeable = inside.copy()
+        seeable[inside] = ~excused[landed[inside, 1], landed[inside, 0]]
+        if seeable.sum() < 10:
+            break
+        part = rendered[seeable]
+        new_scale = float(np.sqrt(len(ax) / len(part)))
+        new_shift = target_centre - new_scale * part.mean(axis=0)
+        converged = abs(new_scale - scale) < 1e-3 * scale and np.linalg.norm(new_shift - shift) < 0.25
+        scale, shift = new_scale, new_shift
+        if converged:
+            break
+    return scale, shift
+
+
 def _describe(
     rgb: np.ndarray,
     depth: np.ndarray,
     intrinsics: CameraIntrinsics,
     samples: np.ndarray,
     silhouette: np.ndarray,
+    position: Callable[[np.ndarray], np.ndarray],
+    size: float,
     use_colour: bool,
     config: ClassicalScaleConfig,
 ) -> _View:
-    """Descriptors of the sampled pixels of one image (see the module docstring)."""
-    ys, xs = np.nonzero(silhouette)
-    centre = np.array([xs.mean(), ys.mean()])
-    size = float(np.sqrt(len(xs)))
+    """Descriptors of the sampled pixels of one image (see the module docstring).
 
-    # Work in a crop around the silhouette: filters cost what the object covers.
+    ``position`` maps ``(N, 2)`` pixels to their normalised position in the silhouette frame;
+    ``size`` is the object's size in this image's pixels (it sets the normal operator's window).
+    """
+    ys, xs = np.nonzero(silhouette | samples)
+    # Work in a crop around the object: filters cost what the object covers.
     margin = int(np.ceil(0.1 * size)) + 3
     x0, y0 = max(0, xs.min() - margin), max(0, ys.min() - margin)
     x1, y1 = min(depth.shape[1], xs.max() + margin + 1), min(depth.shape[0], ys.max() + margin + 1)
@@ -220,10 +301,11 @@ def _describe(
     sv, su = sv[keep], su[keep]
     pixels = np.stack([su + x0, sv + y0], axis=1).astype(np.float64)
 
-    features = [config.position_weight * (pixels - centre) / size]
+    features = [config.position_weight * position(pixels)]
     if config.normal_weight > 0:
+        crop_depth = depth[y0:y1, x0:x1]
         normals = _normals_from_depth(
-            depth[y0:y1, x0:x1], crop_samples | silhouette[y0:y1, x0:x1] & (depth[y0:y1, x0:x1] > 0),
+            crop_depth, (crop_samples | silhouette[y0:y1, x0:x1]) & (crop_depth > 0),
             intrinsics, (x0, y0), max(1, int(round(config.normal_window * size))),
         )
         features.append(config.normal_weight * normals[sv, su])

@@ -72,6 +72,7 @@ class ClassicalSelectConfig(BackendConfig):
     table_margin: float = Field(default=0.005, ge=0.0, description="Volume deeper than this below the table plane counts as below it, metres.")
     support_tolerance: float = Field(default=0.01, ge=0.0, description="A bottom this close to a support rests on it, metres.")
     support_gap_scale: float = Field(default=0.03, gt=0.0, description="Gap beyond the tolerance at which the floating term reaches 1, metres.")
+    support_points: int = Field(default=200, ge=1, description="Points of a mesh's bottom used to measure its gap to other objects.")
     volume_samples: int = Field(default=3000, ge=100, description="Grid points in each mesh's bounding box for inside tests (volume, free space, penetration).")
     occupancy_votes: int = Field(default=1, ge=1, description="Rays per inside test (majority); more tolerate meshes with small holes.")
     # Weights of the score (higher score is better).
@@ -271,6 +272,8 @@ def _prepare(candidate: Candidate, evidence: _Evidence, context: SceneContext, c
         # The bottom: everything within a centimetre (or a fifth of the height) of the lowest point.
         reach = max(0.01, 0.2 * float(height.max() - lowest))
         bottom = surface[height <= lowest + reach]
+        # A regular subset: the gap is a minimum over these, and distance queries are costly.
+        bottom = bottom[:: max(1, int(np.ceil(len(bottom) / config.support_points)))]
         table_gap = lowest
     else:
         bottom, table_gap = surface, float("inf")
@@ -406,6 +409,8 @@ class _SceneScore:
             return 0.0
         h = choice[i]
         gap = max(0.0, self.hypotheses[i][h].table_gap)
+        if gap <= self.config.support_tolerance:
+            return 0.0  # on the table: no need to look for other supports
         for j in self.objects:
             if j != i and j != without:
                 gap = min(gap, self.pairs.gap(i, h, j, choice[j]))

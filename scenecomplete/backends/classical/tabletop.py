@@ -167,7 +167,7 @@ def analyze_tabletop(
         # Only what stands over the table counts: not the wall or the floor seen beyond it. The
         # table's extent comes from pixels at its height that also face up (a wall meets the
         # table's height along its foot, but faces sideways).
-        facing_up = at_table[::2, ::2] & (coarse_normals @ plane[:3].astype(np.float32) > 0.85)
+        facing_up = at_table[::2, ::2] & (np.einsum("hwc,c->hw", coarse_normals, plane[:3].astype(np.float32)) > 0.85)
         over_table, within_table = _over_table(points, plane, points[::2, ::2][facing_up], valid)
         foreground = over_table & (height > params.min_height) & (height < params.max_height)
         lab = cv2.cvtColor(rgb_blur.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
@@ -349,12 +349,12 @@ def _over_table(
     points: np.ndarray, plane: np.ndarray, table: np.ndarray, valid: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Valid pixels whose point, dropped onto the plane, lands on the table: ``(H, W)`` bool
-    within the table grown by 3 cm, and ``(H, W)`` bool within the table itself.
+    within the table grown by 3 cm, and ``(H, W)`` bool within the table shrunk by 1 cm.
 
     The table's extent is the convex hull of ``(N, 3)`` table points in plane coordinates,
     rasterised at 5 mm. The grown hull admits the pixels that may belong to objects (they
     overhang a little; a partly hidden table edge is rough), so a wall or shelf behind the
-    table is not taken for an object; an object must also lie mostly within the table itself,
+    table is not taken for an object; an object must also lie mostly within the shrunk table,
     which drops a wall standing right at the table's edge.
     """
     normal = plane[:3]
@@ -364,18 +364,21 @@ def _over_table(
     basis = np.stack([e1, e2], axis=1).astype(np.float32)  # (3, 2)
     if len(table) < 3:
         return valid.copy(), valid.copy()
-    table_xy = table[:: max(1, len(table) // 20000)] @ basis
+    table_xy = np.einsum("ni,ij->nj", table[:: max(1, len(table) // 20000)], basis)
     cell, grow = 0.005, 0.03
     low = table_xy.min(axis=0) - grow - cell
     shape = tuple(np.ceil((table_xy.max(axis=0) + grow + cell - low) / cell).astype(int) + 1)
     if shape[0] * shape[1] > 4_000_000:  # a table many metres wide: no limit worth drawing
         return valid.copy(), valid.copy()
     hull = cv2.convexHull(((table_xy - low) / cell).astype(np.int32))
-    strict = np.zeros((shape[1], shape[0]), np.uint8)
-    cv2.fillConvexPoly(strict, hull, 1)
+    table_raster = np.zeros((shape[1], shape[0]), np.uint8)
+    cv2.fillConvexPoly(table_raster, hull, 1)
     radius = int(round(grow / cell))
-    grown = cv2.dilate(strict, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)))
-    cells = np.floor((points[valid] @ basis - low) / cell).astype(np.int64)
+    grown = cv2.dilate(table_raster, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)))
+    # 1 cm inside the edge: a wall standing at the edge has its foot on the hull's boundary.
+    strict = cv2.erode(table_raster, np.ones((5, 5), np.uint8))
+    # einsum, not a BLAS product: with an inner size of 3, BLAS threads only cost time.
+    cells = np.floor((np.einsum("ni,ij->nj", points[valid], basis) - low) / cell).astype(np.int64)
     within = (cells[:, 0] >= 0) & (cells[:, 0] < shape[0]) & (cells[:, 1] >= 0) & (cells[:, 1] < shape[1])
     results = []
     for raster in (grown, strict):

@@ -182,3 +182,11 @@ def no_plane_scene(rng: np.random.Generator) -> SyntheticScene:
     ball = trimesh.creation.icosphere(subdivisions=5, radius=0.4)
     ball.apply_translation([0.0, 0.0, 0.8])
     return render([], rng, table=False, extra_meshes=[(ball, (200, 120, 40))], camera_to_world=np.eye(4))
+
+
+def wall_scene(rng: np.random.Generator) -> SyntheticScene:
+    """The red box and blue cylinder on a table that stands against a green wall (the wall's
+    face on the table's far edge), seen from low enough that the wall fills the top of the view."""
+    wall = trimesh.creation.box(extents=(2.0, 0.02, 0.8))
+    wall.apply_translation([0.0, 0.76, 0.1])
+    return render([RED_BOX, BLUE_CYLINDER], rng, target=(0.0, 0.3, 0.0), extra_meshes=[(wall, (90, 140, 90))])

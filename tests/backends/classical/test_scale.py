@@ -101,7 +101,7 @@ def estimator(**overrides) -> ClassicalScaler:
 def test_metric_mesh_in_the_camera_frame_estimates_one(scene, index: int) -> None:
     _, meshes, _ = scene
     shape = GeneratedShape(mesh=meshes[index], view_pose=Pose.identity(), view_intrinsics=CAMERA, metric=True)
-    estimate = estimator().estimate(request_for(scene, index), shape)
+    estimate = estimator(trust_metric=False).estimate(request_for(scene, index), shape)
     assert estimate.estimated
     assert estimate.matches >= 100
     assert estimate.scale == pytest.approx(1.0, rel=0.05)
@@ -121,10 +121,25 @@ def test_uncoloured_mesh_still_matches(scene) -> None:
     assert value == pytest.approx(1.0 / 3.0, rel=0.05)
 
 
-def test_trusted_metric_shape_is_passed_through(scene) -> None:
+def test_amodal_mask_that_misses_the_hidden_part_is_tolerated(scene) -> None:
+    # An inpainter that did not complete the occluded box: amodal mask = visible mask. The
+    # render's part that falls behind the occluder is left out of the silhouette alignment.
+    context, meshes, _ = scene
+    request = request_for(scene, 0)
+    assert context.masks[0].sum() < 0.8 * request.amodal.mask.sum()  # the box is well hidden
+    visible_only = GenerationInput(
+        object_index=0,
+        context=context,
+        amodal=AmodalView(mask=context.masks[0], rgb=request.amodal.rgb, crop=request.amodal.crop),
+        points=request.points,
+    )
+    assert estimator().scale(visible_only, canonical_shape(meshes[0], 0.5)) == pytest.approx(2.0, rel=0.05)
+
+
+def test_metric_shape_is_passed_through_by_default(scene) -> None:
     _, meshes, _ = scene
     shape = GeneratedShape(mesh=meshes[0], view_pose=Pose.identity(), view_intrinsics=CAMERA, metric=True)
-    estimate = estimator(trust_metric=True).estimate(request_for(scene, 0), shape)
+    estimate = estimator().estimate(request_for(scene, 0), shape)
     assert estimate.scale == 1.0 and not estimate.estimated
     assert "trust_metric" in estimate.reason
 
@@ -143,7 +158,7 @@ def test_failed_matching_of_a_non_metric_shape_raises(scene) -> None:
 
 def test_failed_matching_of_a_metric_shape_keeps_one_and_says_why(scene, caplog) -> None:
     _, meshes, _ = scene
-    estimate = estimator().estimate(request_for(scene, 0), out_of_view(meshes[0], metric=True))
+    estimate = estimator(trust_metric=False).estimate(request_for(scene, 0), out_of_view(meshes[0], metric=True))
     assert estimate.scale == 1.0 and not estimate.estimated
     assert "estimate failed" in estimate.reason and "not visible" in estimate.reason
     assert "estimate failed" in caplog.text
@@ -156,6 +171,6 @@ def test_too_few_matches_is_an_error_not_a_guess(scene) -> None:
 
 
 def test_registered_under_the_scale_stage() -> None:
-    config = load_backend_config("scale", {"backend": "classical", "trust_metric": True})
-    assert isinstance(config, ClassicalScaleConfig) and config.trust_metric
+    config = load_backend_config("scale", {"backend": "classical", "trust_metric": False})
+    assert isinstance(config, ClassicalScaleConfig) and not config.trust_metric
     assert isinstance(config.build(), ClassicalScaler)

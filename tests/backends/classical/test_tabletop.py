@@ -9,6 +9,7 @@ from tests.backends.classical.tabletop_scenes import (
     empty_table_scene,
     flush_boxes_scene,
     no_plane_scene,
+    wall_scene,
 )
 
 from scenecomplete.backends.classical.tabletop import (
@@ -59,6 +60,13 @@ def test_empty_table_has_no_objects():
     assert analysis.table_plane is not None
     assert analysis.objects == []
     assert "nothing stands on the table" in analysis.message
+
+
+def test_wall_behind_the_table_is_not_an_object():
+    scene = wall_scene(np.random.default_rng(0))
+    analysis = analyze_tabletop(scene.frame)
+    assert len(analysis.objects) == 2
+    assert best_iou_per_truth(analysis.objects, scene.masks).min() >= 0.8
 
 
 # ------------------------------------------------------------------------- the objects
