@@ -12,8 +12,9 @@ query the same mesh under many poses (registration, selection).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import open3d as o3d
@@ -59,7 +60,7 @@ class RenderResult:
 
 
 def render_mesh(
-    mesh: "trimesh.Trimesh",
+    mesh: trimesh.Trimesh,
     intrinsics: CameraIntrinsics,
     camera_from_mesh: np.ndarray,
     *,
@@ -79,7 +80,7 @@ def render_mesh(
 
 
 def render_meshes(
-    meshes: Sequence["trimesh.Trimesh"],
+    meshes: Sequence[trimesh.Trimesh],
     intrinsics: CameraIntrinsics,
     camera_from_meshes: Sequence[np.ndarray] | None = None,
     *,
@@ -120,7 +121,7 @@ class MeshRaycaster:
     one of these instead of calling :func:`render_mesh` each time.
     """
 
-    def __init__(self, mesh: "trimesh.Trimesh") -> None:
+    def __init__(self, mesh: trimesh.Trimesh) -> None:
         self.mesh = mesh
         self.vertices = np.asarray(mesh.vertices, dtype=np.float64)
         self._scene = o3d.t.geometry.RaycastingScene()
@@ -244,7 +245,7 @@ def _cast(
 
 def _assemble(
     hits: dict[str, np.ndarray] | None,
-    meshes: Sequence["trimesh.Trimesh"],
+    meshes: Sequence[trimesh.Trimesh],
     intrinsics: CameraIntrinsics,
     region: tuple[int, int, int, int] | None,
     camera_from_scene_rotation: np.ndarray,
@@ -292,7 +293,10 @@ def _assemble(
             continue
         mine = geometry == k
         albedo[mine] = _interpolate_colour(
-            meshes[k], source, hits["primitive_ids"][mine].astype(np.int64), hits["primitive_uvs"][mine].astype(np.float64)
+            meshes[k],
+            source,
+            hits["primitive_ids"][mine].astype(np.int64),
+            hits["primitive_uvs"][mine].astype(np.float64),
         )
     lit = albedo * (ambient + (1.0 - ambient) * cosine)[..., None]
     region_rgb = rgb[window]
@@ -300,7 +304,7 @@ def _assemble(
     return RenderResult(depth, normals, mask, triangle_ids, instance, shading, rgb, has_colour)
 
 
-def _colour_source(mesh: "trimesh.Trimesh") -> str | None:
+def _colour_source(mesh: trimesh.Trimesh) -> str | None:
     """``"vertex"``, ``"face"`` or None: where the mesh keeps its colours (textures are baked)."""
     kind = getattr(mesh.visual, "kind", None)
     if kind in ("vertex", "face"):
@@ -310,9 +314,7 @@ def _colour_source(mesh: "trimesh.Trimesh") -> str | None:
     return None
 
 
-def _interpolate_colour(
-    mesh: "trimesh.Trimesh", source: str, triangles: np.ndarray, uvs: np.ndarray
-) -> np.ndarray:
+def _interpolate_colour(mesh: trimesh.Trimesh, source: str, triangles: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     """``(N, 3)`` float colour at hit points given their triangles and barycentric ``(u, v)``."""
     if source == "face":
         return np.asarray(mesh.visual.face_colors, dtype=np.float64)[triangles, :3]

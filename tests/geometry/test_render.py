@@ -32,7 +32,7 @@ def test_tilted_plane_depth_follows_the_plane_equation() -> None:
     tilt = trimesh.transformations.rotation_matrix(np.radians(30.0), [1.0, 0.0, 0.0])
     plane = trimesh.creation.box((10.0, 10.0, 1e-4))
     result = render_mesh(plane, CAMERA, translation(0.0, 0.0, 1.0) @ tilt)
-    v, u = np.mgrid[0 : CAMERA.height, 0 : CAMERA.width]
+    v = np.mgrid[0 : CAMERA.height, 0 : CAMERA.width][0]
     ray_y = (v - CAMERA.cy) / CAMERA.fy
     expected = 1.0 / (1.0 - ray_y * np.tan(np.radians(30.0)))  # z = 1 + (z ray_y) tan(30)
     np.testing.assert_allclose(result.depth, expected, atol=2e-4)

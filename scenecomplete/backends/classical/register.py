@@ -10,14 +10,14 @@ Pipeline (per hypothesis):
 1. Local starts: the initial pose; the initial pose turned about the table normal through the
    mesh's centre (objects on a table are mostly confused by a turn about the vertical); the
    initial pose flipped 180 degrees about each principal axis of the mesh. Each start is first
-   moved so its visible side is centred on the observation.
+   moved so its visible side is centred on the observation. When the initial pose already
+   reaches ``good_merit``, it is the only start.
 2. Coarse stage for every start: point-to-point ICP (Open3D) of a sparse subset of the points
    against the whole mesh surface. Far from the optimum the current visible side is the wrong
    part of the mesh, and point-to-plane slides off when the matched surface is one or two planes.
 3. Fine stages for the best few: ICP against the visible side, re-cast at every stage, with
    shrinking correspondence distances; point-to-plane (Tukey-robust) at the finest ones, with
    point-to-point as the fallback where point-to-plane is singular and jumps away.
-   When the initial pose already reaches ``good_merit``, it is the only local start.
 4. Only if no local result reaches ``good_merit``: the same for the 24 axis-aligned
    orientations of the mesh's principal frame and the best poses of a global registration
    (FPFH features, RANSAC over feature correspondences).
@@ -66,33 +66,99 @@ class ClassicalRegisterConfig(BackendConfig):
     version: ClassVar[str] = "1"
 
     # Observation and scoring.
-    voxel_size: float = Field(default=0.004, gt=0.0, description="Voxel size of the observed cloud and of the mesh samples ICP matches against, metres.")
-    max_points: int = Field(default=1500, ge=50, description="Observed points kept after voxel downsampling (a regular subset beyond this).")
-    inlier_distance: float = Field(default=0.005, gt=0.0, description="An observed point within this distance of the mesh's visible surface is an inlier (fitness, RMSE), metres.")
-    judge_spacing: float = Field(default=0.002, gt=0.0, description="Spacing of the visible-side samples that fitness and RMSE are measured against, metres.")
-    free_space_weight: float = Field(default=1.0, ge=0.0, description="Merit lost per unit share of the mesh's visible surface lying in space the camera saw empty (needs the depth image).")
-    free_space_margin: float = Field(default=0.01, ge=0.0, description="A surface point this far in front of the measured depth is in seen-empty space, metres.")
+    voxel_size: float = Field(
+        default=0.004,
+        gt=0.0,
+        description="Voxel size of the observed cloud and of the mesh samples ICP matches against, metres.",
+    )
+    max_points: int = Field(
+        default=1500, ge=50, description="Observed points kept after voxel downsampling (a regular subset beyond this)."
+    )
+    inlier_distance: float = Field(
+        default=0.005,
+        gt=0.0,
+        description="An observed point this close to the mesh's visible surface is an inlier (fitness, RMSE), metres.",
+    )
+    judge_spacing: float = Field(
+        default=0.002,
+        gt=0.0,
+        description="Spacing of the visible-side samples that fitness and RMSE are measured against, metres.",
+    )
+    free_space_weight: float = Field(
+        default=1.0,
+        ge=0.0,
+        description="Merit lost per unit share of visible mesh surface lying in seen-empty space (needs depth).",
+    )
+    free_space_margin: float = Field(
+        default=0.01,
+        ge=0.0,
+        description="A surface point this far in front of the measured depth is in seen-empty space, metres.",
+    )
     # Starts.
-    table_turns: int = Field(default=4, ge=1, description="Starts spread evenly in angle about the table normal (1: only the initial pose).")
-    principal_flips: bool = Field(default=True, description="Add starts flipped 180 degrees about each principal axis of the mesh.")
-    good_merit: float = Field(default=0.95, ge=0.0, le=1.0, description="A pose with this merit (fitness less the free-space penalty) explains the observation: an initial pose reaching it is only refined, and the wider search runs only when no local start reaches it.")
-    principal_orientations: bool = Field(default=True, description="In the wider search, try all 24 axis-aligned orientations of the mesh's principal frame.")
-    global_starts: int = Field(default=2, ge=0, description="Best distinct RANSAC poses added to the wider search (0: no global registration).")
+    table_turns: int = Field(
+        default=4, ge=1, description="Starts spread evenly in angle about the table normal (1: only the initial pose)."
+    )
+    principal_flips: bool = Field(
+        default=True, description="Add starts flipped 180 degrees about each principal axis of the mesh."
+    )
+    good_merit: float = Field(
+        default=0.95,
+        ge=0.0,
+        le=1.0,
+        description="Merit (fitness less free-space penalty) that counts as explained; below it more starts are tried.",
+    )
+    principal_orientations: bool = Field(
+        default=True,
+        description="In the wider search, try all 24 axis-aligned orientations of the mesh's principal frame.",
+    )
+    global_starts: int = Field(
+        default=2, ge=0, description="Best distinct RANSAC poses added to the wider search (0: no global registration)."
+    )
     ransac_hypotheses: int = Field(default=3000, ge=10, description="RANSAC samples of 3 feature correspondences.")
-    feature_voxel_factor: float = Field(default=2.0, gt=0.0, description="FPFH is computed on clouds downsampled to this many ICP voxels.")
-    seed: int = Field(default=0, description="Seed of the RANSAC sampler (a local generator; the process state is never touched).")
+    feature_voxel_factor: float = Field(
+        default=2.0, gt=0.0, description="FPFH is computed on clouds downsampled to this many ICP voxels."
+    )
+    seed: int = Field(
+        default=0, description="Seed of the RANSAC sampler (a local generator; the process state is never touched)."
+    )
     # ICP.
-    icp_distances: tuple[float, ...] = Field(default=(0.03, 0.012, 0.006), min_length=1, description="Correspondence distances of the ICP stages, coarse to fine, metres; the first is the coarse stage every start gets.")
+    icp_distances: tuple[float, ...] = Field(
+        default=(0.03, 0.012, 0.006),
+        min_length=1,
+        description="ICP stage correspondence distances, coarse to fine, metres (every start gets the first).",
+    )
     icp_iterations: int = Field(default=25, ge=1, description="ICP iterations per stage at most.")
-    coarse_points: int = Field(default=600, ge=10, description="Observed points used by the coarse ICP stage (a regular subset).")
-    refine_best: int = Field(default=3, ge=1, description="Starts per search that go on to the fine ICP stages (best after the coarse stage; the initial one always among the local ones).")
-    visible_side_below: float = Field(default=0.015, gt=0.0, description="ICP stages with a correspondence distance at or below this match the camera-visible side of the mesh; coarser stages match the whole surface.")
-    point_to_plane_below: float = Field(default=0.01, gt=0.0, description="ICP stages with a correspondence distance at or below this use point-to-plane (precise near the optimum); coarser stages use point-to-point (wider basin).")
+    coarse_points: int = Field(
+        default=600, ge=10, description="Observed points used by the coarse ICP stage (a regular subset)."
+    )
+    refine_best: int = Field(
+        default=3,
+        ge=1,
+        description="Starts per search refined by the fine ICP stages (the initial start always among the local ones).",
+    )
+    visible_side_below: float = Field(
+        default=0.015,
+        gt=0.0,
+        description="ICP stages at or below this distance match only the visible side, coarser ones all of it, metres.",
+    )
+    point_to_plane_below: float = Field(
+        default=0.01,
+        gt=0.0,
+        description="ICP stages at or below this distance use point-to-plane; coarser ones point-to-point, metres.",
+    )
     # Choice.
-    fitness_tie: float = Field(default=0.01, ge=0.0, description="Merit (fitness less the free-space penalty) differences up to this count as ties, decided by RMSE.")
-    rmse_tie: float = Field(default=0.0003, ge=0.0, description="RMSE differences up to this (metres) count as ties, decided by closeness to the initial pose.")
+    fitness_tie: float = Field(
+        default=0.01,
+        ge=0.0,
+        description="Merit differences up to this count as ties, decided by RMSE.",
+    )
+    rmse_tie: float = Field(
+        default=0.0003,
+        ge=0.0,
+        description="RMSE differences up to this (metres) count as ties, decided by closeness to the initial pose.",
+    )
 
-    def build(self) -> "ClassicalRegistrar":
+    def build(self) -> ClassicalRegistrar:
         return ClassicalRegistrar(self)
 
 
@@ -178,7 +244,10 @@ def register_mesh(
         if not fine:
             return promising
         return [
-            judge.score(_refine(observed, raycaster, whole_surface, r.camera_from_mesh, intrinsics, fine, config, centre=False), r.start)
+            judge.score(
+                _refine(observed, raycaster, whole_surface, r.camera_from_mesh, intrinsics, fine, config, centre=False),
+                r.start,
+            )
             for r in promising
         ]
 
@@ -200,7 +269,9 @@ def register_mesh(
     best = _choose(refined + [kept_as_is], initial, config)
     if best.fitness < kept_as_is.fitness:
         best = kept_as_is
-    return Registration(pose=Pose.from_matrix(_orthonormalise(best.camera_from_mesh)), fitness=best.fitness, rmse=best.rmse)
+    return Registration(
+        pose=Pose.from_matrix(_orthonormalise(best.camera_from_mesh)), fitness=best.fitness, rmse=best.rmse
+    )
 
 
 def score_pose(
@@ -376,7 +447,9 @@ def _refine(
                 distance,
                 np.linalg.inv(pose),
                 estimation,
-                _reg.ICPConvergenceCriteria(relative_fitness=1e-5, relative_rmse=1e-5, max_iteration=config.icp_iterations),
+                _reg.ICPConvergenceCriteria(
+                    relative_fitness=1e-5, relative_rmse=1e-5, max_iteration=config.icp_iterations
+                ),
             )
             moved = np.linalg.inv(result.transformation)
             # Point-to-plane is singular when the matched surface is one or two planes (it can

@@ -32,8 +32,9 @@ default (``trust_metric``): its scale is known exactly, and an estimate can only
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, ClassVar
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -61,20 +62,47 @@ class ClassicalScaleConfig(BackendConfig):
     name: ClassVar[str] = "classical"
     version: ClassVar[str] = "1"
 
-    max_samples: int = Field(default=3000, ge=50, description="Pixels sampled per image for matching (grid subsampling).")
-    position_weight: float = Field(default=1.0, ge=0.0, description="Weight of the position-in-silhouette feature (unit: silhouette size).")
-    normal_weight: float = Field(default=0.3, ge=0.0, description="Weight of the surface-normal feature (unit: chord between unit normals).")
-    colour_weight: float = Field(default=0.15, ge=0.0, description="Weight of the Lab chroma feature (unit: 100 Lab units); used only when the mesh has colours.")
-    normal_window: float = Field(default=0.04, gt=0.0, description="Depth-smoothing window for normals, as a fraction of the silhouette size.")
-    max_descriptor_distance: float = Field(default=0.25, gt=0.0, description="Mutual matches farther apart than this in descriptor space are dropped.")
-    edge_erosion: int = Field(default=2, ge=0, description="Pixels peeled off the mask edges before sampling (mixed depth at silhouettes).")
+    max_samples: int = Field(
+        default=3000, ge=50, description="Pixels sampled per image for matching (grid subsampling)."
+    )
+    position_weight: float = Field(
+        default=1.0, ge=0.0, description="Weight of the position-in-silhouette feature (unit: silhouette size)."
+    )
+    normal_weight: float = Field(
+        default=0.3, ge=0.0, description="Weight of the surface-normal feature (unit: chord between unit normals)."
+    )
+    colour_weight: float = Field(
+        default=0.15,
+        ge=0.0,
+        description="Weight of the Lab chroma feature (unit: 100 Lab units); used only when the mesh has colours.",
+    )
+    normal_window: float = Field(
+        default=0.04, gt=0.0, description="Depth-smoothing window for normals, as a fraction of the silhouette size."
+    )
+    max_descriptor_distance: float = Field(
+        default=0.25, gt=0.0, description="Mutual matches farther apart than this in descriptor space are dropped."
+    )
+    edge_erosion: int = Field(
+        default=2, ge=0, description="Pixels peeled off the mask edges before sampling (mixed depth at silhouettes)."
+    )
     min_matches: int = Field(default=30, ge=3, description="Fewer matches than this is a failed estimate.")
-    trim: float = Field(default=0.1, ge=0.0, lt=0.5, description="Fraction of extreme correspondences dropped by the scale estimate.")
-    alignment_iterations: int = Field(default=8, ge=0, description="Occlusion-aware silhouette alignment rounds (0: amodal-mask moments only).")
-    max_zoom: float = Field(default=8.0, gt=1.0, description="Largest factor the render's intrinsics may be zoomed by to match the observation's pixel scale.")
-    trust_metric: bool = Field(default=True, description="Return 1.0 for shapes the generator marks metric without estimating (False: estimate them too, as a check of the generator).")
+    trim: float = Field(
+        default=0.1, ge=0.0, lt=0.5, description="Fraction of extreme correspondences dropped by the scale estimate."
+    )
+    alignment_iterations: int = Field(
+        default=8, ge=0, description="Occlusion-aware silhouette alignment rounds (0: amodal-mask moments only)."
+    )
+    max_zoom: float = Field(
+        default=8.0,
+        gt=1.0,
+        description="Largest factor the render's intrinsics may be zoomed by to match the observation's pixel scale.",
+    )
+    trust_metric: bool = Field(
+        default=True,
+        description="Return 1.0 for shapes marked metric without estimating (False: estimate them too, as a check).",
+    )
 
-    def build(self) -> "ClassicalScaler":
+    def build(self) -> ClassicalScaler:
         return ClassicalScaler(self)
 
 
@@ -132,7 +160,9 @@ class ClassicalScaler:
             if isinstance(error, ScaleEstimationError):
                 raise
             raise ScaleEstimationError(f"object {request.object_index}: scale estimate failed: {error}") from error
-        return ScaleEstimate(value, len(observed), f"{len(observed)} dense classical-descriptor matches", estimated=True)
+        return ScaleEstimate(
+            value, len(observed), f"{len(observed)} dense classical-descriptor matches", estimated=True
+        )
 
 
 # ---------------------------------------------------------------------------- matching
@@ -195,15 +225,29 @@ def match_observation_to_render(
 
     has_colour = rendered.has_colour[0] and config.colour_weight > 0
     observed = _describe(
-        frame.rgb, frame.depth.astype(np.float64), frame.intrinsics, samples, amodal, observed_position,
-        size * scale_2d, has_colour, config,
+        frame.rgb,
+        frame.depth.astype(np.float64),
+        frame.intrinsics,
+        samples,
+        amodal,
+        observed_position,
+        size * scale_2d,
+        has_colour,
+        config,
     )
     render_samples = _erode(rendered.mask, config.edge_erosion)
     if render_samples.sum() < config.min_matches:
         render_samples = rendered.mask
     generated = _describe(
-        rendered.rgb, rendered.depth.astype(np.float64), render_intrinsics, render_samples, rendered.mask,
-        render_position, size, has_colour, config,
+        rendered.rgb,
+        rendered.depth.astype(np.float64),
+        render_intrinsics,
+        render_samples,
+        rendered.mask,
+        render_position,
+        size,
+        has_colour,
+        config,
     )
 
     obs_index, gen_index = _mutual_nearest(observed.descriptors, generated.descriptors, config.max_descriptor_distance)
@@ -305,8 +349,11 @@ def _describe(
     if config.normal_weight > 0:
         crop_depth = depth[y0:y1, x0:x1]
         normals = _normals_from_depth(
-            crop_depth, (crop_samples | silhouette[y0:y1, x0:x1]) & (crop_depth > 0),
-            intrinsics, (x0, y0), max(1, int(round(config.normal_window * size))),
+            crop_depth,
+            (crop_samples | silhouette[y0:y1, x0:x1]) & (crop_depth > 0),
+            intrinsics,
+            (x0, y0),
+            max(1, round(config.normal_window * size)),
         )
         features.append(config.normal_weight * normals[sv, su])
     if use_colour:

@@ -34,14 +34,20 @@ The reported score of hypothesis ``h`` of object ``i`` is the scene score with `
 and the others at their final choice, less the part that does not depend on ``h``: its own
 terms, its penetration with the others, and the support it gives the others
 (``supports_others``: how much less the others float because it is there). Ranking by it is
-ranking by the scene score.
+ranking by the scene score. Each hypothesis's terms also record ``unary`` (the weighted sum of
+the unary terms), ``score``, ``registration_fitness`` and ``volume`` (m^3).
+
+Known limit: every term looks at what the camera saw, so among hypotheses that all agree with
+the observation (a generator that carves by free space makes them so) the one that fits the
+visible surface most tightly wins, whatever its hidden part looks like.
 """
 
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar, Sequence
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -66,34 +72,85 @@ class ClassicalSelectConfig(BackendConfig):
     version: ClassVar[str] = "1"
 
     # Evidence thresholds.
-    depth_tolerance: float = Field(default=0.01, gt=0.0, description="Rendered and measured depth within this agree (depth_inlier), metres.")
-    depth_truncation: float = Field(default=0.03, gt=0.0, description="Depth errors are clipped at this in depth_error (a missed pixel counts this much), metres.")
-    free_space_margin: float = Field(default=0.01, ge=0.0, description="A point this far in front of the measured surface is in seen-empty space, metres.")
-    table_margin: float = Field(default=0.005, ge=0.0, description="Volume deeper than this below the table plane counts as below it, metres.")
-    support_tolerance: float = Field(default=0.01, ge=0.0, description="A bottom this close to a support rests on it, metres.")
-    support_gap_scale: float = Field(default=0.03, gt=0.0, description="Gap beyond the tolerance at which the floating term reaches 1, metres.")
-    support_points: int = Field(default=200, ge=1, description="Points of a mesh's bottom used to measure its gap to other objects.")
-    volume_samples: int = Field(default=3000, ge=100, description="Grid points in each mesh's bounding box for inside tests (volume, free space, penetration).")
-    occupancy_votes: int = Field(default=1, ge=1, description="Rays per inside test (majority); more tolerate meshes with small holes.")
+    depth_tolerance: float = Field(
+        default=0.01, gt=0.0, description="Rendered and measured depth within this agree (depth_inlier), metres."
+    )
+    depth_truncation: float = Field(
+        default=0.03,
+        gt=0.0,
+        description="Depth errors are clipped at this in depth_error (a missed pixel counts this much), metres.",
+    )
+    free_space_margin: float = Field(
+        default=0.01,
+        ge=0.0,
+        description="A point this far in front of the measured surface is in seen-empty space, metres.",
+    )
+    table_margin: float = Field(
+        default=0.005, ge=0.0, description="Volume deeper than this below the table plane counts as below it, metres."
+    )
+    support_tolerance: float = Field(
+        default=0.01, ge=0.0, description="A bottom this close to a support rests on it, metres."
+    )
+    support_gap_scale: float = Field(
+        default=0.03, gt=0.0, description="Gap beyond the tolerance at which the floating term reaches 1, metres."
+    )
+    support_points: int = Field(
+        default=200, ge=1, description="Points of a mesh's bottom used to measure its gap to other objects."
+    )
+    volume_samples: int = Field(
+        default=3000,
+        ge=100,
+        description="Grid points in each mesh's bounding box for inside tests (volume, free space, penetration).",
+    )
+    occupancy_votes: int = Field(
+        default=1, ge=1, description="Rays per inside test (majority); more tolerate meshes with small holes."
+    )
     # Weights of the score (higher score is better).
-    depth_inlier_weight: float = Field(default=1.0, ge=0.0, description="Reward per unit share of visible pixels whose depth the render explains.")
-    depth_error_weight: float = Field(default=1.0, ge=0.0, description="Penalty per unit of the normalised robust depth error.")
-    surface_free_space_weight: float = Field(default=2.0, ge=0.0, description="Penalty per unit share of rendered surface lying in seen-empty space.")
-    volume_free_space_weight: float = Field(default=2.0, ge=0.0, description="Penalty per unit share of volume lying in seen-empty space.")
-    silhouette_weight: float = Field(default=1.0, ge=0.0, description="Reward per unit of the visibility-aware silhouette IoU.")
-    below_table_weight: float = Field(default=3.0, ge=0.0, description="Penalty per unit share of volume below the table.")
-    penetration_weight: float = Field(default=3.0, ge=0.0, description="Penalty per unit of pairwise intersection over the smaller volume, per pair.")
+    depth_inlier_weight: float = Field(
+        default=1.0, ge=0.0, description="Reward per unit share of visible pixels whose depth the render explains."
+    )
+    depth_error_weight: float = Field(
+        default=1.0, ge=0.0, description="Penalty per unit of the normalised robust depth error."
+    )
+    surface_free_space_weight: float = Field(
+        default=2.0, ge=0.0, description="Penalty per unit share of rendered surface lying in seen-empty space."
+    )
+    volume_free_space_weight: float = Field(
+        default=2.0, ge=0.0, description="Penalty per unit share of volume lying in seen-empty space."
+    )
+    silhouette_weight: float = Field(
+        default=1.0, ge=0.0, description="Reward per unit of the visibility-aware silhouette IoU."
+    )
+    below_table_weight: float = Field(
+        default=3.0, ge=0.0, description="Penalty per unit share of volume below the table."
+    )
+    penetration_weight: float = Field(
+        default=3.0, ge=0.0, description="Penalty per unit of pairwise intersection over the smaller volume, per pair."
+    )
     floating_weight: float = Field(default=1.0, ge=0.0, description="Penalty per unit of the floating term.")
-    registration_weight: float = Field(default=0.0, ge=0.0, description="Reward per unit of the registration fitness (0: the depth terms already measure it).")
+    registration_weight: float = Field(
+        default=0.0,
+        ge=0.0,
+        description="Reward per unit of the registration fitness (0: the depth terms already measure it).",
+    )
     # Search.
-    exhaustive_limit: int = Field(default=4096, ge=1, description="Try every combination when there are at most this many; otherwise ICM.")
+    exhaustive_limit: int = Field(
+        default=4096, ge=1, description="Try every combination when there are at most this many; otherwise ICM."
+    )
     max_sweeps: int = Field(default=20, ge=1, description="ICM sweeps over the objects at most.")
 
-    def build(self) -> "ClassicalSelector":
+    def build(self) -> ClassicalSelector:
         return ClassicalSelector(self)
 
 
-UNARY_TERMS = ("depth_inlier", "depth_error", "surface_in_free_space", "volume_in_free_space", "silhouette_iou", "below_table")
+UNARY_TERMS = (
+    "depth_inlier",
+    "depth_error",
+    "surface_in_free_space",
+    "volume_in_free_space",
+    "silhouette_iou",
+    "below_table",
+)
 
 
 @dataclass(eq=False)
@@ -132,9 +189,7 @@ def select_scene(context: SceneContext, candidates: Sequence[Candidate], config:
     if not by_object:
         return Selection(ranking={}, scores={}, terms={})
     evidence = _Evidence.from_context(context, config)
-    hypotheses = {
-        i: [_prepare(c, evidence, context, config) for c in group] for i, group in by_object.items()
-    }
+    hypotheses = {i: [_prepare(c, evidence, config) for c in group] for i, group in by_object.items()}
     objects = sorted(hypotheses)
     pairs = _Pairs(hypotheses, evidence.has_table, config)
     scene = _SceneScore(hypotheses, pairs, config)
@@ -186,7 +241,7 @@ def _group(candidates: Sequence[Candidate], object_count: int) -> dict[int, list
 
 
 def _iterated_conditional_modes(
-    objects: list[int], hypotheses: dict[int, list[_Hypothesis]], scene: "_SceneScore", config: ClassicalSelectConfig
+    objects: list[int], hypotheses: dict[int, list[_Hypothesis]], scene: _SceneScore, config: ClassicalSelectConfig
 ) -> dict[int, int]:
     choice = {i: int(np.argmax([h.unary for h in hypotheses[i]])) for i in objects}
     for _ in range(config.max_sweeps):
@@ -231,7 +286,7 @@ class _Evidence:
         return self.table_plane is not None
 
     @classmethod
-    def from_context(cls, context: SceneContext, config: ClassicalSelectConfig) -> "_Evidence":
+    def from_context(cls, context: SceneContext, config: ClassicalSelectConfig) -> _Evidence:
         frame = context.frame
         valid = frame.valid_depth
         depth = np.where(valid, frame.depth, 0.0).astype(np.float32)
@@ -259,7 +314,7 @@ class _Evidence:
         return known & (seen > z + margin), known
 
 
-def _prepare(candidate: Candidate, evidence: _Evidence, context: SceneContext, config: ClassicalSelectConfig) -> _Hypothesis:
+def _prepare(candidate: Candidate, evidence: _Evidence, config: ClassicalSelectConfig) -> _Hypothesis:
     """Build one hypothesis's geometry and unary terms."""
     mesh = candidate.mesh_in_camera
     raycaster = MeshRaycaster(mesh)
@@ -285,7 +340,9 @@ def _prepare(candidate: Candidate, evidence: _Evidence, context: SceneContext, c
     return hypothesis
 
 
-def _inside_grid(raycaster: MeshRaycaster, bounds: np.ndarray, config: ClassicalSelectConfig) -> tuple[np.ndarray, float]:
+def _inside_grid(
+    raycaster: MeshRaycaster, bounds: np.ndarray, config: ClassicalSelectConfig
+) -> tuple[np.ndarray, float]:
     """Regular grid points (cell centres) in the bounds that lie inside the mesh, and the cell volume."""
     extent = np.maximum(bounds[1] - bounds[0], 1e-6)
     spacing = float(np.cbrt(np.prod(extent) / config.volume_samples))
@@ -357,7 +414,9 @@ def _weighted_unary(terms: dict[str, float], fitness: float, config: ClassicalSe
 class _Pairs:
     """Pairwise penetration and support gaps between hypotheses of different objects (lazy)."""
 
-    def __init__(self, hypotheses: dict[int, list[_Hypothesis]], has_table: bool, config: ClassicalSelectConfig) -> None:
+    def __init__(
+        self, hypotheses: dict[int, list[_Hypothesis]], has_table: bool, config: ClassicalSelectConfig
+    ) -> None:
         self.hypotheses = hypotheses
         self.has_table = has_table
         self.config = config

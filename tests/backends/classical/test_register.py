@@ -73,7 +73,10 @@ CYLINDER = trimesh.creation.cylinder(radius=0.035, height=0.10, sections=64)
 # An L-shaped block with arms of 10 and 7 cm: no symmetry (equal arms would make it symmetric
 # about the diagonal), so every turn or flip is a different pose.
 L_BLOCK = trimesh.boolean.union(
-    [trimesh.creation.box((0.10, 0.04, 0.06)), trimesh.creation.box((0.04, 0.03, 0.06)).apply_translation([0.03, 0.035, 0.0])],
+    [
+        trimesh.creation.box((0.10, 0.04, 0.06)),
+        trimesh.creation.box((0.04, 0.03, 0.06)).apply_translation([0.03, 0.035, 0.0]),
+    ],
     engine="manifold",
 )
 
@@ -127,7 +130,9 @@ def test_wider_search_finds_a_pose_far_from_the_start() -> None:
 def test_mesh_already_in_the_camera_frame_stays_put(mesh: trimesh.Trimesh) -> None:
     # A classical generator builds the mesh in the camera frame: the initial pose is identity.
     in_camera = mesh.copy().apply_transform(standing(mesh, 25.0, [0.0, 0.02, 0.6]))
-    result = register_mesh(partial_cloud(in_camera, np.eye(4)), in_camera, np.eye(4), CAMERA, TABLE, ClassicalRegisterConfig())
+    result = register_mesh(
+        partial_cloud(in_camera, np.eye(4)), in_camera, np.eye(4), CAMERA, TABLE, ClassicalRegisterConfig()
+    )
     estimate = result.pose.as_matrix()
     assert rotation_error_deg(estimate, np.eye(4)) < 1.0
     # The mesh sits where it was (its origin is the camera, so compare where its centre went).

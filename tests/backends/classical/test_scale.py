@@ -6,11 +6,20 @@ import numpy as np
 import pytest
 import trimesh
 
-from scenecomplete.backends.classical.scale import ClassicalScaleConfig, ClassicalScaler, ScaleEstimationError
+from scenecomplete.backends.classical.scale import (
+    ClassicalScaleConfig,
+    ClassicalScaler,
+    ScaleEstimationError,
+)
 from scenecomplete.geometry.camera import backproject
 from scenecomplete.geometry.render import render_mesh, render_meshes
 from scenecomplete.model import CameraIntrinsics, Pose, RGBDFrame
-from scenecomplete.stages.contracts import AmodalView, GeneratedShape, GenerationInput, SceneContext
+from scenecomplete.stages.contracts import (
+    AmodalView,
+    GeneratedShape,
+    GenerationInput,
+    SceneContext,
+)
 from scenecomplete.stages.registry import load_backend_config
 
 CAMERA = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)

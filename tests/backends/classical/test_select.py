@@ -120,7 +120,9 @@ def test_below_table_is_penalised(box_on_table) -> None:
     scene, _, _ = box_on_table
     truth = box((0.07, 0.05, 0.10), yaw_deg=20.0)
     sunk = box((0.07, 0.05, 0.16), z=-0.06, yaw_deg=20.0)  # same visible part, reaching 6 cm into the table
-    selection = select_scene(scene.context, [scene.candidate(0, 0, sunk), scene.candidate(0, 1, truth)], ClassicalSelectConfig())
+    selection = select_scene(
+        scene.context, [scene.candidate(0, 0, sunk), scene.candidate(0, 1, truth)], ClassicalSelectConfig()
+    )
     assert selection.terms[(0, 0)]["below_table"] > 0.3
     assert selection.ranking[0] == [1, 0]
 
@@ -134,7 +136,9 @@ def test_floating_hypothesis_loses_to_a_supported_one() -> None:
     truth = box((0.06, 0.06, 0.08))
     slab = box((0.06, 0.06, 0.01), z=0.07)
     scene = Tabletop([truth], LOOKING_DOWN)
-    selection = select_scene(scene.context, [scene.candidate(0, 0, slab), scene.candidate(0, 1, truth)], ClassicalSelectConfig())
+    selection = select_scene(
+        scene.context, [scene.candidate(0, 0, slab), scene.candidate(0, 1, truth)], ClassicalSelectConfig()
+    )
     slab_terms, box_terms = selection.terms[(0, 0)], selection.terms[(0, 1)]
     assert slab_terms["depth_inlier"] == pytest.approx(box_terms["depth_inlier"], abs=0.02)
     assert slab_terms["floating"] == 1.0 and box_terms["floating"] == 0.0
