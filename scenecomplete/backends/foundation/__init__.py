@@ -1,0 +1,1 @@
+"""The `foundation` profile: the paper's pretrained models (GPU; weights from a local directory)."""
