@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serializer, field_validator
 
 from scenecomplete.errors import ConfigError
 from scenecomplete.stages.registry import STAGES, BackendConfig, load_backend_config
@@ -105,9 +105,13 @@ def load_pipeline_config(
         custom = True
     if seeds is not None:
         chosen_seeds = seeds
-    return PipelineConfig(
-        profile="custom" if custom and _differs(specs, profile) else profile, seeds=chosen_seeds, stages=specs
-    )
+    try:
+        return PipelineConfig(
+            profile="custom" if custom and _differs(specs, profile) else profile, seeds=chosen_seeds, stages=specs
+        )
+    except ValidationError as error:
+        reasons = "; ".join(str(e["msg"]).removeprefix("Value error, ") for e in error.errors())
+        raise ConfigError(f"invalid pipeline configuration: {reasons}") from error
 
 
 def _differs(specs: dict[str, dict[str, Any]], profile: str) -> bool:

@@ -55,16 +55,29 @@ class BackendConfig(BaseModel):
         return {"backend": self.name, **self.model_dump(mode="json")}
 
 
-@cache
-def available_backends() -> dict[str, dict[str, type[BackendConfig]]]:
-    """Registered backend configs by stage and name."""
-    found: dict[str, dict[str, type[BackendConfig]]] = {stage: {} for stage in STAGES}
+def backend_names() -> dict[str, list[str]]:
+    """Registered backend names per stage (nothing is imported)."""
+    found: dict[str, list[str]] = {stage: [] for stage in STAGES}
     for entry in entry_points(group=ENTRY_POINT_GROUP):
         stage, _, name = entry.name.partition(".")
-        if stage not in found or not name:
-            continue
-        found[stage][name] = entry.load()
-    return found
+        if stage in found and name:
+            found[stage].append(name)
+    return {stage: sorted(names) for stage, names in found.items()}
+
+
+@cache
+def backend_config_class(stage: str, name: str) -> type[BackendConfig]:
+    """Import one backend's config class. Only the chosen backend is imported, so a plugin
+    whose heavy dependencies are absent never breaks another backend."""
+    for entry in entry_points(group=ENTRY_POINT_GROUP, name=f"{stage}.{name}"):
+        return entry.load()
+    known = ", ".join(backend_names().get(stage, [])) or "none installed"
+    raise ConfigError(f"unknown {stage} backend {name!r} (known: {known})")
+
+
+def available_backends() -> dict[str, dict[str, type[BackendConfig]]]:
+    """Every registered backend config, imported (for listings and docs)."""
+    return {stage: {name: backend_config_class(stage, name) for name in names} for stage, names in backend_names().items()}
 
 
 def load_backend_config(stage: str, spec: str | dict[str, Any] | BackendConfig) -> BackendConfig:
@@ -79,11 +92,10 @@ def load_backend_config(stage: str, spec: str | dict[str, Any] | BackendConfig) 
         spec = {"backend": spec}
     fields = dict(spec)
     name = fields.pop("backend", None)
-    backends = available_backends()[stage]
-    if name not in backends:
-        known = ", ".join(sorted(backends)) or "none installed"
-        raise ConfigError(f"unknown {stage} backend {name!r} (known: {known})")
+    if not isinstance(name, str):
+        raise ConfigError(f"the {stage} stage needs a backend name (known: {', '.join(backend_names()[stage])})")
+    config_class = backend_config_class(stage, name)
     try:
-        return backends[name](**fields)
+        return config_class(**fields)
     except ValueError as error:
         raise ConfigError(f"invalid {stage} backend config for {name!r}: {error}") from error
