@@ -28,7 +28,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   "$venv/bin/python" -m pip install -q --upgrade pip >/dev/null
   # torch first, exactly pinned: a looser request can pull a multi-GB CUDA build.
   "$venv/bin/python" -m pip install -q "torch==2.13.0"
-  "$venv/bin/python" -m pip install -q -e "$repo[dev,dask]"
+  "$venv/bin/python" -m pip install -q -e "$repo[dev,dask,foundation]"
   echo "$want" > "$stamp"
 fi
 export PATH="$venv/bin:$PATH"
