@@ -5,7 +5,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from importlib.metadata import entry_points
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import fsspec
 
@@ -61,8 +61,12 @@ def available_readers() -> dict[str, type[DatasetReader]]:
     return readers
 
 
-def open_dataset(url: str, layout: str | None = None) -> DatasetReader:
-    """Open ``url`` with the named reader, or the one that recognises its layout."""
+def open_dataset(url: str, layout: str | None = None, **options: Any) -> DatasetReader:
+    """Open ``url`` with the named reader, or the one that recognises its layout.
+
+    ``options`` go to the reader (e.g. ``camera="kinect"`` for GraspNet-1B, ``splits=["test"]``
+    for BOP).
+    """
     fs, root = fsspec.core.url_to_fs(str(url))
     if not fs.exists(root):
         raise InputError(url, "path does not exist")
@@ -70,7 +74,7 @@ def open_dataset(url: str, layout: str | None = None) -> DatasetReader:
     if layout is not None:
         if layout not in readers:
             raise InputError(url, f"unknown dataset layout {layout!r} (known: {', '.join(sorted(readers))})")
-        return readers[layout](url)
+        return readers[layout](url, **options)
     matches = [name for name, reader in sorted(readers.items()) if reader.detect(str(url))]
     if not matches:
         raise InputError(
@@ -79,4 +83,6 @@ def open_dataset(url: str, layout: str | None = None) -> DatasetReader:
             "cam_K.txt), a GraspNet-1B root (scenes/scene_XXXX/...) or a BOP dataset "
             "(<split>/<scene>/scene_camera.json)",
         )
-    return readers[matches[0]](url)
+    if len(matches) > 1:
+        raise InputError(url, f"ambiguous dataset layout: looks like {' and '.join(matches)}; pass the layout explicitly")
+    return readers[matches[0]](url, **options)

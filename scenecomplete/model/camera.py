@@ -49,6 +49,9 @@ class CameraIntrinsics(BaseModel):
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"intrinsic matrix must be 3x3, got shape {K.shape}")
+        # A transposed matrix (principal point in the last row) would otherwise pass quietly.
+        if not np.allclose(K[2], [0.0, 0.0, 1.0]) or not np.allclose([K[1, 0], K[2, 0], K[2, 1]], 0.0):
+            raise ValueError(f"intrinsic matrix must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
         return cls(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width, height=height)
 
     @property

@@ -70,8 +70,12 @@ class RGBDFrame:
         valid = np.isfinite(self.depth) & (self.depth > 0)
         if not valid.any():
             raise InputError(where, "depth is zero or NaN everywhere: no valid measurement")
-        self.rgb.setflags(write=False)
-        self.depth.setflags(write=False)
+        # Read-only views: the frame cannot be changed through itself, and the caller's own
+        # arrays keep their flags.
+        for name in ("rgb", "depth"):
+            view = getattr(self, name).view()
+            view.setflags(write=False)
+            object.__setattr__(self, name, view)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -124,7 +128,7 @@ class GroundTruthObject:
 
 
 @functools.lru_cache(maxsize=256)
-def _load_mesh_cached(source: str, unit_scale: float) -> "trimesh.Trimesh":
+def _load_mesh_cached(source: str, unit_scale: float, version: str) -> "trimesh.Trimesh":
     from scenecomplete.storage.codecs import load_mesh_file
 
     mesh = load_mesh_file(source)
@@ -133,8 +137,20 @@ def _load_mesh_cached(source: str, unit_scale: float) -> "trimesh.Trimesh":
     return mesh
 
 
+def _file_version(source: str) -> str:
+    """Size and modification time, so a file rewritten at the same path is read again."""
+    import fsspec
+
+    try:
+        fs, path = fsspec.core.url_to_fs(source)
+        info = fs.info(path)
+    except (OSError, ValueError):
+        return ""  # the loader reports a missing file with its own message
+    return f"{info.get('size')}:{info.get('mtime', info.get('created', ''))}"
+
+
 def _load_mesh_in_metres(source: str, unit_scale: float) -> "trimesh.Trimesh":
-    return _load_mesh_cached(source, float(unit_scale)).copy()
+    return _load_mesh_cached(source, float(unit_scale), _file_version(source)).copy()
 
 
 @dataclass(eq=False)

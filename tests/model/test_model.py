@@ -162,3 +162,17 @@ class TestRGBDFrame:
         rgb, depth = self._arrays()
         with pytest.raises(InputError, match="scene id"):
             RGBDFrame(scene_id, rgb, depth, _camera())
+
+
+class TestIntrinsicsMatrix:
+    def test_transposed_matrix_is_refused(self):
+        K = _camera().matrix
+        with pytest.raises(ValueError, match=r"\[0, 0, 1\]"):
+            CameraIntrinsics.from_matrix(K.T, 8, 6)
+
+    def test_frame_leaves_callers_arrays_writable(self):
+        rgb = np.zeros((6, 8, 3), np.uint8)
+        depth = np.full((6, 8), 0.5, np.float32)
+        frame = RGBDFrame("s", rgb, depth, _camera())
+        assert rgb.flags.writeable and depth.flags.writeable
+        assert not frame.depth.flags.writeable
