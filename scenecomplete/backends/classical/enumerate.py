@@ -31,7 +31,7 @@ class ClassicalEnumerateConfig(BackendConfig):
         description="Table plane and instance segmentation parameters (share them with the segmenter).",
     )
 
-    def build(self) -> "ClassicalEnumerator":
+    def build(self) -> ClassicalEnumerator:
         return ClassicalEnumerator(self)
 
 

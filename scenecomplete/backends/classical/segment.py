@@ -18,13 +18,19 @@ The candidates then go through the paper's greedy non-overlapping selection
 from __future__ import annotations
 
 import re
-from typing import ClassVar, Sequence
+from collections.abc import Sequence
+from typing import ClassVar
 
 import numpy as np
 from pydantic import Field
 from scipy.optimize import linear_sum_assignment
 
-from scenecomplete.backends.classical.tabletop import TabletopObject, TabletopParams, cached_tabletop_analysis
+from scenecomplete.backends.classical.tabletop import (
+    TabletopObject,
+    TabletopParams,
+    cached_tabletop_analysis,
+    colour_distance,
+)
 from scenecomplete.model import ObjectPrompt, RGBDFrame
 from scenecomplete.stages.contracts import Segment, Segmentation
 from scenecomplete.stages.registry import BackendConfig
@@ -47,7 +53,7 @@ class ClassicalSegmentConfig(BackendConfig):
     )
     min_area: int = Field(default=50, ge=1, description="Smallest mask kept after overlap removal, pixels.")
 
-    def build(self) -> "ClassicalSegmenter":
+    def build(self) -> ClassicalSegmenter:
         return ClassicalSegmenter(self)
 
 
@@ -92,34 +98,28 @@ class ClassicalSegmenter:
 
 # ------------------------------------------------------------------------------- prompt matching
 
-_COLOUR_WORDS = {
-    "red": "red", "maroon": "red", "crimson": "red", "scarlet": "red",
-    "orange": "orange",
-    "yellow": "yellow", "gold": "yellow", "golden": "yellow",
-    "green": "green", "lime": "green", "olive": "green",
-    "blue": "blue", "navy": "blue", "cyan": "blue", "teal": "blue", "turquoise": "blue",
-    "purple": "purple", "violet": "purple", "lilac": "purple", "magenta": "pink",
-    "pink": "pink",
-    "brown": "brown", "beige": "brown", "tan": "brown", "wooden": "brown",
-    "white": "white", "cream": "white",
-    "grey": "grey", "gray": "grey", "silver": "grey", "metal": "grey", "metallic": "grey",
-    "black": "black",
+_COLOUR_REFERENCES = {
+    "red": (200, 30, 30), "orange": (230, 120, 20), "yellow": (230, 200, 40), "green": (40, 150, 60),
+    "blue": (30, 70, 200), "cyan": (30, 180, 200), "purple": (120, 50, 160), "magenta": (200, 40, 150),
+    "pink": (240, 150, 170), "brown": (120, 75, 40), "white": (235, 235, 235), "grey": (128, 128, 128),
+    "black": (25, 25, 25),
 }  # fmt: skip
-"""Words of a free-form prompt that name a colour, mapped to the analysis's basic colours."""
+"""Typical sRGB of the colour names a describer uses; an object is compared with all of them."""
 
-_RELATED_COLOURS = {
-    frozenset(pair)
-    for pair in [
-        ("red", "orange"), ("red", "pink"), ("red", "brown"), ("orange", "yellow"), ("orange", "brown"),
-        ("yellow", "brown"), ("yellow", "green"), ("green", "blue"), ("blue", "purple"), ("purple", "pink"),
-        ("white", "grey"), ("grey", "black"), ("brown", "black"),
-    ]
+_COLOUR_WORDS = {
+    **{name: name for name in _COLOUR_REFERENCES},
+    "maroon": "red", "crimson": "red", "scarlet": "red", "gold": "yellow", "golden": "yellow",
+    "lime": "green", "olive": "green", "navy": "blue", "teal": "cyan", "turquoise": "cyan",
+    "violet": "purple", "lilac": "purple", "fuchsia": "magenta", "beige": "brown", "tan": "brown",
+    "wooden": "brown", "cream": "white", "gray": "grey", "silver": "grey", "metal": "grey", "metallic": "grey",
 }  # fmt: skip
-"""Colour pairs a shaded or differently lit object is easily called by (half a match)."""
+"""Words of a free-form prompt that name a colour, mapped to a reference colour."""
 
 _SHAPE_WORDS = {
     "box": {"box", "carton", "package", "pack", "packet", "cube", "block", "crate", "brick", "case", "sponge"},
-    "cylinder": {"can", "cylinder", "bottle", "cup", "mug", "jar", "tin", "tube", "glass", "jug", "pitcher", "canister"},
+    "cylinder": {
+        "can", "cylinder", "bottle", "cup", "mug", "jar", "tin", "tube", "glass", "jug", "pitcher", "canister",
+    },
     "round object": {"ball", "sphere", "round", "apple", "fruit", "lemon", "peach", "plum", "pear", "tomato", "orange"},
     "elongated object": {
         "banana", "marker", "knife", "spoon", "fork", "screwdriver", "pen", "pencil", "elongated", "stick",
@@ -134,29 +134,41 @@ def _words(text: str) -> list[str]:
     return re.findall(r"[a-z]+", text.lower())
 
 
+def _colour_match(word_colours: set[str], obj: TabletopObject) -> float:
+    """How well the named colours fit the object's measured lit colour: 1 when one of them is
+    the object's basic colour name or the reference colour nearest to it, 0.25 when one is
+    nearly as near, -0.5 otherwise (the prompt names another colour)."""
+    if obj.colour in word_colours:
+        return 1.0
+    distances = {name: float(colour_distance(obj.rgb, ref)) for name, ref in _COLOUR_REFERENCES.items()}
+    nearest = min(distances.values())
+    best = min(distances[c] for c in word_colours)
+    if best <= nearest + 3.0:
+        return 1.0
+    if best <= nearest + 12.0:
+        return 0.25
+    return -0.5
+
+
 def prompt_similarity(text: str, obj: TabletopObject) -> float:
     """How well a free-form prompt describes an analysed object (higher is better).
 
     The prompt's own name for the object (the same text) scores highest. Otherwise colour words
-    count most (the object's colour 1, a related colour 0.5, another colour -0.5) and shape
-    words add 0.5 (or -0.25 for another shape's word): colour is what a describer and the
-    analysis agree on most often, shape names differ ("bottle" for an elongated object).
+    count most (see :func:`_colour_match`: the object's measured colour against reference
+    colours, so "cyan" and "blue" or "magenta" and "pink" are told apart) and shape words add
+    0.5 (or -0.25 for another shape's word): colour is what a describer and the analysis agree
+    on most often, shape names differ ("bottle" for an elongated object).
     """
     if text.strip().lower() == obj.name:
         return 3.0
-    words = _words(text)
+    words = set(_words(text))
     colours = {_COLOUR_WORDS[w] for w in words if w in _COLOUR_WORDS}
-    score = 0.0
-    if colours:
-        if obj.colour in colours:
-            score += 1.0
-        elif any(frozenset((obj.colour, c)) in _RELATED_COLOURS for c in colours):
-            score += 0.5
-        else:
-            score -= 0.5
-    # "orange" is a colour first; as a shape word it counts only when another colour is named.
-    shape_words = set(words) - ({"orange"} if colours == {"orange"} else set())
-    hinted = {shape for shape, keys in _SHAPE_WORDS.items() if shape_words & keys}
+    # "orange" is a colour, unless another colour is named too: then it is the fruit.
+    fruit = "orange" in words and len(colours) > 1
+    if fruit:
+        colours.discard("orange")
+    score = _colour_match(colours, obj) if colours else 0.0
+    hinted = {shape for shape, keys in _SHAPE_WORDS.items() if (words if fruit else words - {"orange"}) & keys}
     if obj.shape in hinted:
         score += 0.5
     elif hinted:

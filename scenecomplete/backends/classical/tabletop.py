@@ -2,25 +2,33 @@
 
 One call finds the table plane and splits what stands on it into objects, class-agnostically:
 
-1. **Table**: RANSAC plane on the back-projected depth (subsampled), refined by least squares,
-   normal towards the camera. The support surface is preferred over an object's face by
-   penalising planes with many points behind them. Too few inliers means "no table": the
+1. **Table**: RANSAC plane on the back-projected depth (hypotheses scored on a subsample),
+   refined by least squares, normal towards the camera. The support surface is preferred over
+   an object's face by penalising planes with many points behind them; a plane counts as the
+   table only if it holds enough of the points and its inliers' normals agree with it (a large
+   ball filling the view has a band of points near some plane too). Without a table the
    analysis goes on over the whole frame and says so in its message.
-2. **Over-segmentation** in image space of the pixels above the table: connected components of
-   the pixels that lie on no edge, where an edge is a depth discontinuity (relative to depth),
-   a concave crease (the convexity criterion of LCCP, Stein et al. 2014, on finite-difference
-   normals: ``(n_b - n_a) . (x_b - x_a) < 0``), or a colour discontinuity (Lab). Convex creases
-   are not edges: they join the faces of one object.
-3. **Merging** on the region adjacency graph: two regions merge when their shared boundary is
-   mostly neither a depth jump nor concave and their shading-invariant colours are alike;
-   small fragments (texture, noise) join their most similar neighbour across any boundary that
-   is not a depth jump.
-4. **Completion of the masks**: pixels without depth (dropout at edges, dark or shiny spots) and
+2. **Foreground**: points 6 mm to 0.5 m above the table whose drop onto the plane lands on the
+   table (not a wall or the floor beyond it), plus flat things barely above the depth noise
+   (a fork, a lid) that a Gaussian model of the table's colour rejects.
+3. **Over-segmentation** in image space: connected components of the foreground pixels that
+   lie on no edge, where an edge is a depth discontinuity (relative to depth), a concave
+   crease (the convexity criterion of LCCP, Stein et al. 2014, on finite-difference normals:
+   ``(n_b - n_a) . (x_b - x_a) < 0``), or a colour discontinuity (Lab). Convex creases are not
+   edges: they join the faces of one object.
+4. **Merging** on the region adjacency graph, most similar pair first: across boundaries that
+   are mostly neither a depth jump nor concave when the shading-invariant colours are alike,
+   across a concave crease (not a jump) only when the colours are nearly equal (a joint of one
+   object). Fragments (texture, slivers) join an enclosing or same-coloured neighbour first.
+5. **Bridging**: pieces of one object that a nearer object cuts apart (a fork across a box)
+   are joined when their colours are alike, what lies between them is in front of them rather
+   than visible table, and their facing ends are close in 3D.
+6. **Completion of the masks**: pixels without depth (dropout at edges, dark or shiny spots) and
    the object's lowest millimetres, which the height threshold leaves on the table, join the
    nearest object when their colour is closer to that object's than to the table's.
 
-The analysis is cached per frame and parameters, so the enumerator and the segmenter of one
-run share it.
+Each object gets a confidence, a basic colour name and a rough shape name. The analysis is
+cached per frame and parameters, so the enumerator and the segmenter of one run share it.
 """
 
 from __future__ import annotations
@@ -33,7 +41,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy import ndimage
 
 from scenecomplete.geometry.camera import pixel_rays
@@ -47,7 +55,9 @@ class TabletopParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     seed: int = Field(default=0, description="Seed of the RANSAC plane sampler.")
-    plane_threshold: float = Field(default=0.008, gt=0, description="RANSAC inlier distance to the table plane, metres.")
+    plane_threshold: float = Field(
+        default=0.008, gt=0, description="RANSAC inlier distance to the table plane, metres."
+    )
     ransac_iterations: int = Field(default=300, ge=1, description="Number of RANSAC plane hypotheses.")
     ransac_sample: int = Field(default=4000, ge=3, description="Points subsampled to score RANSAC hypotheses.")
     below_penalty: float = Field(
@@ -57,23 +67,40 @@ class TabletopParams(BaseModel):
         default=0.15, ge=0, le=1, description="Fraction of valid depth pixels the table must cover to count as found."
     )
     plane_normal_tolerance_deg: float = Field(
-        default=15.0, gt=0, lt=90, description="Table inliers' normals must mostly lie within this angle of the plane's, degrees."
+        default=15.0,
+        gt=0,
+        lt=90,
+        description="Table inliers' normals must mostly lie within this angle of the plane's, degrees.",
     )
     table_colour_sigma: float = Field(
-        default=5.0, gt=0, description="Colour distance from the table (in its standard deviations) that marks a flat object."
+        default=5.0,
+        gt=0,
+        description="Colour distance from the table (in its standard deviations) that marks a flat object.",
     )
     min_height: float = Field(default=0.006, ge=0, description="Height above the table where objects start, metres.")
     max_height: float = Field(default=0.5, gt=0, description="Height above the table where objects end, metres.")
-    depth_edge_abs: float = Field(default=0.01, gt=0, description="Smallest depth jump across 2 pixels that is an edge, metres.")
-    depth_edge_rel: float = Field(default=0.02, ge=0, description="Depth jump across 2 pixels that is an edge, as a fraction of depth.")
-    normal_radius: int = Field(default=3, ge=1, description="Half-size of the window smoothing points for normals, pixels.")
-    concave_angle_deg: float = Field(default=25.0, gt=0, lt=180, description="Normal angle across a concave crease that is an edge, degrees.")
-    colour_edge: float = Field(default=14.0, gt=0, description="Lab difference across 2 pixels that is a colour edge.")
+    depth_edge_abs: float = Field(
+        default=0.01, gt=0, description="Smallest depth jump across 2 pixels that is an edge, metres."
+    )
+    depth_edge_rel: float = Field(
+        default=0.02, ge=0, description="Depth jump across 2 pixels that is an edge, as a fraction of depth."
+    )
+    normal_radius: int = Field(
+        default=3, ge=1, description="Half-size of the window smoothing points for normals, pixels."
+    )
+    concave_angle_deg: float = Field(
+        default=25.0, gt=0, lt=180, description="Normal angle across a concave crease that is an edge, degrees."
+    )
+    colour_edge: float = Field(
+        default=14.0, gt=0, description="Lab difference across 2 pixels (1.5x across 4) that is a colour edge."
+    )
     colour_merge: float = Field(
         default=10.0, gt=0, description="Shading-invariant colour distance below which adjacent regions merge."
     )
     crease_colour_merge: float = Field(
-        default=4.0, ge=0, description="Colour distance below which regions merge across a concave crease (not a depth jump)."
+        default=4.0,
+        ge=0,
+        description="Colour distance below which regions merge across a concave crease (not a depth jump).",
     )
     geometric_boundary: float = Field(
         default=0.4, gt=0, le=1, description="Fraction of depth-jump or concave pixels that makes a boundary a cut."
@@ -87,11 +114,21 @@ class TabletopParams(BaseModel):
     min_object_fraction: float = Field(
         default=0.0006, ge=0, description="Objects smaller than this fraction of the image are dropped."
     )
-    min_object_height: float = Field(default=0.012, ge=0, description="Objects must reach this height above the table, metres.")
+    min_object_height: float = Field(
+        default=0.012, ge=0, description="Objects must reach this height above the table, metres."
+    )
     bridge_gap_fraction: float = Field(
-        default=0.04, ge=0, description="Widest occluder that may split one object in two, as a fraction of the image size."
+        default=0.04,
+        ge=0,
+        description="Widest occluder that may split one object in two, as a fraction of the image size.",
     )
     fill_radius: int = Field(default=8, ge=0, description="How far masks may grow into pixels without depth, pixels.")
+
+    @model_validator(mode="after")
+    def _heights_ordered(self) -> TabletopParams:
+        if self.min_height >= self.max_height:
+            raise ValueError(f"min_height ({self.min_height}) must be below max_height ({self.max_height})")
+        return self
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,6 +143,7 @@ class TabletopObject:
             "flat object", "object").
         extent: ``(3,)`` metres: footprint major, footprint minor, height above the table (a PCA
             extent of the visible points when there is no table).
+        rgb: ``(3,)`` mean colour of the object's lit half (its brighter pixels), 0-255.
     """
 
     mask: np.ndarray
@@ -113,6 +151,7 @@ class TabletopObject:
     colour: str
     shape: str
     extent: np.ndarray
+    rgb: np.ndarray
 
     @property
     def name(self) -> str:
@@ -163,23 +202,9 @@ def analyze_tabletop(
     if plane is not None:
         height = signed_distance(points.reshape(-1, 3), plane).reshape(depth.shape).astype(np.float32)
         height[~valid] = 0.0
-        at_table = valid & (np.abs(height) <= params.min_height)
-        # Only what stands over the table counts: not the wall or the floor seen beyond it. The
-        # table's extent comes from pixels at its height that also face up (a wall meets the
-        # table's height along its foot, but faces sideways).
-        facing_up = at_table[::2, ::2] & (np.einsum("hwc,c->hw", coarse_normals, plane[:3].astype(np.float32)) > 0.85)
-        over_table, within_table = _over_table(points, plane, points[::2, ::2][facing_up], valid)
-        foreground = over_table & (height > params.min_height) & (height < params.max_height)
-        lab = cv2.cvtColor(rgb_blur.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
-        # Flat things (a fork, a lid) barely rise above the depth noise; their colour tells them
-        # from the table. Isolated specks of either kind are noise.
-        unlike_table = valid & _unlike_table(lab, at_table, params)
-        # Pixels right next to a standing object mix its colour into the table's (blur,
-        # antialiasing): they are the object's outline, not a flat object.
-        outline = cv2.dilate(foreground.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-        flat = _open(over_table & at_table & unlike_table & ~outline, ~valid)
-        foreground = _open(foreground, ~valid) | flat
-        table_pixels = at_table & ~flat
+        foreground, table_pixels, unlike_table, within_table = _foreground_on_table(
+            points, height, valid, coarse_normals, rgb_blur, plane, params
+        )
     else:
         height = None
         foreground = within_table = valid.copy()
@@ -232,9 +257,16 @@ def analyze_tabletop(
     )
     min_pixels = max(1, int(params.min_object_fraction * image_area))
     if trace is not None:
-        trace.update(crop=np.array([[crop[0].start, crop[0].stop], [crop[1].start, crop[1].stop]]), jump=jump,
-                     concave=concave, colour_edge=colour_edge, foreground=foreground, regions=regions, merged=labels)
-    gap_px = int(round(params.bridge_gap_fraction * max(height_px, width_px)))
+        trace.update(
+            crop=np.array([[crop[0].start, crop[0].stop], [crop[1].start, crop[1].stop]]),
+            jump=jump,
+            concave=concave,
+            colour_edge=colour_edge,
+            foreground=foreground,
+            regions=regions,
+            merged=labels,
+        )
+    gap_px = round(params.bridge_gap_fraction * max(height_px, width_px))
     labels = _bridge_occlusions(labels, points, valid, rgb_blur, frame.intrinsics.fx, gap_px, params)
     if trace is not None:
         trace["bridged"] = labels
@@ -281,7 +313,10 @@ def cached_tabletop_analysis(frame: RGBDFrame, params: TabletopParams | None = N
             return _CACHE[key]
     analysis = analyze_tabletop(frame, params)
     for obj in analysis.objects:
-        obj.mask.setflags(write=False)
+        for array in (obj.mask, obj.extent, obj.rgb):
+            array.setflags(write=False)
+    if analysis.table_plane is not None:
+        analysis.table_plane.setflags(write=False)
     with _CACHE_LOCK:
         _CACHE[key] = analysis
         _CACHE.move_to_end(key)
@@ -331,7 +366,9 @@ def _find_table(
     inlier_normals = check_normals[on_plane]
     inlier_normals = inlier_normals[np.linalg.norm(inlier_normals, axis=1) > 0.5]
     if len(inlier_normals):
-        agreeing = float(np.mean(inlier_normals @ fit.plane[:3] > np.cos(np.radians(params.plane_normal_tolerance_deg))))
+        agreeing = float(
+            np.mean(inlier_normals @ fit.plane[:3] > np.cos(np.radians(params.plane_normal_tolerance_deg)))
+        )
     else:
         agreeing = 0.0
     if agreeing < 0.5:
@@ -343,6 +380,46 @@ def _find_table(
 
 
 # ------------------------------------------------------------------------------- pixel cues
+
+
+def _foreground_on_table(
+    points: np.ndarray,
+    height: np.ndarray,
+    valid: np.ndarray,
+    coarse_normals: np.ndarray,
+    rgb_blur: np.ndarray,
+    plane: np.ndarray,
+    params: TabletopParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Which pixels may belong to objects on the table, all ``(H, W)`` bool.
+
+    Args:
+        points: ``(H, W, 3)`` camera-frame points; ``height``: ``(H, W)`` metres above the table;
+        valid: pixels with depth; coarse_normals: ``(H/2, W/2, 3)`` normals of every surface;
+        rgb_blur: ``(H, W, 3)`` smoothed colour image.
+
+    Returns:
+        ``foreground`` (standing objects, and flat ones told from the table by colour),
+        ``table_pixels`` (the table itself), ``unlike_table`` (colours the table does not
+        have) and ``within_table`` (points over the table's extent, shrunk by 1 cm).
+    """
+    at_table = valid & (np.abs(height) <= params.min_height)
+    # Only what stands over the table counts: not the wall or the floor seen beyond it. The
+    # table's extent comes from pixels at its height that also face up (a wall meets the
+    # table's height along its foot, but faces sideways).
+    facing_up = at_table[::2, ::2] & (np.einsum("hwc,c->hw", coarse_normals, plane[:3].astype(np.float32)) > 0.85)
+    over_table, within_table = _over_table(points, plane, points[::2, ::2][facing_up], valid)
+    standing = over_table & (height > params.min_height) & (height < params.max_height)
+    # Flat things (a fork, a lid) barely rise above the depth noise; their colour tells them
+    # from the table. Isolated specks of either kind are noise.
+    lab = cv2.cvtColor(rgb_blur.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+    unlike_table = valid & _unlike_table(lab, at_table, params)
+    # Pixels right next to a standing object mix its colour into the table's (blur,
+    # antialiasing): they are the object's outline, not a flat object.
+    outline = cv2.dilate(standing.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    flat = _open(over_table & at_table & unlike_table & ~outline, ~valid)
+    foreground = _open(standing, ~valid) | flat
+    return foreground, at_table & ~flat, unlike_table, within_table
 
 
 def _over_table(
@@ -373,7 +450,7 @@ def _over_table(
     hull = cv2.convexHull(((table_xy - low) / cell).astype(np.int32))
     table_raster = np.zeros((shape[1], shape[0]), np.uint8)
     cv2.fillConvexPoly(table_raster, hull, 1)
-    radius = int(round(grow / cell))
+    radius = round(grow / cell)
     grown = cv2.dilate(table_raster, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)))
     # 1 cm inside the edge: a wall standing at the edge has its foot on the hull's boundary.
     strict = cv2.erode(table_raster, np.ones((5, 5), np.uint8))
@@ -418,7 +495,6 @@ def _unlike_table(lab: np.ndarray, table: np.ndarray, params: TabletopParams) ->
     centred = (lab - mean.astype(np.float32)).reshape(-1, 3)
     distance_sq = np.einsum("ni,ij,nj->n", centred, precision.astype(np.float32), centred).reshape(table.shape)
     return distance_sq > params.table_colour_sigma**2
-
 
 
 def _denoised_depth(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -741,9 +817,13 @@ def _bridge_occlusions(
     height_px, width_px = labels.shape
     flat = labels.ravel()
     area = np.bincount(flat, minlength=count + 1).astype(np.float64)
-    mean_rgb = np.stack(
-        [np.bincount(flat, weights=rgb[..., c].ravel().astype(np.float64), minlength=count + 1) for c in range(3)], 1
-    ) / np.maximum(area, 1)[:, None]
+    mean_rgb = (
+        np.stack(
+            [np.bincount(flat, weights=rgb[..., c].ravel().astype(np.float64), minlength=count + 1) for c in range(3)],
+            1,
+        )
+        / np.maximum(area, 1)[:, None]
+    )
     boxes = ndimage.find_objects(labels)
     touching = set()
     for first, second in ((np.s_[:, :-1], np.s_[:, 1:]), (np.s_[:-1, :], np.s_[1:, :])):
@@ -938,35 +1018,71 @@ def dominant_colour(rgb_pixels: np.ndarray) -> str:
     return _COLOUR_NAMES[int(np.argmax(votes))]
 
 
+def lit_colour(rgb_pixels: np.ndarray) -> np.ndarray:
+    """``(3,)`` mean of the brighter half of ``(N, 3)`` RGB pixels: the object's colour where
+    it is lit, which names compare against (shading only darkens)."""
+    pixels = np.asarray(rgb_pixels, np.float64).reshape(-1, 3)
+    if len(pixels) == 0:
+        return np.zeros(3)
+    brightness = pixels.sum(axis=1)
+    return pixels[brightness >= np.median(brightness)].mean(axis=0)
+
+
+def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares sphere through ``(N, 3)`` points (N >= 4): centre ``(3,)``, radius and RMS
+    radial residual, metres. Algebraic fit (``|p|^2 = 2 c . p + k``), which is linear."""
+    design = np.column_stack([2.0 * points, np.ones(len(points))])
+    solution, *_ = np.linalg.lstsq(design, (points**2).sum(axis=1), rcond=None)
+    centre = solution[:3]
+    radius = float(np.sqrt(max(solution[3] + centre @ centre, 0.0)))
+    residual = np.linalg.norm(points - centre, axis=1) - radius
+    return centre, radius, float(np.sqrt(np.mean(residual**2)))
+
+
+def fit_circle(points_2d: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares circle through ``(N, 2)`` points (N >= 3): centre ``(2,)``, radius, RMS."""
+    design = np.column_stack([2.0 * points_2d, np.ones(len(points_2d))])
+    solution, *_ = np.linalg.lstsq(design, (points_2d**2).sum(axis=1), rcond=None)
+    centre = solution[:2]
+    radius = float(np.sqrt(max(solution[2] + centre @ centre, 0.0)))
+    residual = np.linalg.norm(points_2d - centre, axis=1) - radius
+    return centre, radius, float(np.sqrt(np.mean(residual**2)))
+
+
 def shape_name(points: np.ndarray, normals: np.ndarray, plane: np.ndarray | None) -> tuple[str, np.ndarray]:
-    """A rough shape name for an object's visible ``(N, 3)`` points and ``(N, 3)`` unit normals.
+    """A rough shape name for an object's visible ``(N, 3)`` points and ``(M, 3)`` unit normals
+    (of its interior pixels; zero rows are ignored), with the table plane if there is one.
 
     Extents are measured in the table frame (footprint PCA, height above the table) or by 3D
     PCA without a table. Then: thin and wide is "flat object", one extent 2.5x the others is
-    "elongated object"; otherwise the normals decide: mostly in up to three directions is
-    "box", spread over one great circle (an axis they are all perpendicular to) is
-    "cylinder", spread in two directions is "round object".
+    "elongated object", normals mostly in up to three directions is "box"; otherwise the
+    visible surface is fitted with a sphere and with cylinders (standing: a circle in the
+    footprint; lying: a circle across the footprint's long axis) and the best fit, relative to
+    its radius, names it "round object" or "cylinder" if it is good enough. Failing that,
+    normals spread over one great circle still mean "cylinder"; else "object".
 
     Returns:
         The name and the ``(3,)`` extents, metres.
     """
     if len(points) < 20:
         return "object", np.zeros(3)
+    if len(points) > 3000:  # a deterministic subsample: the fits do not need every pixel
+        points = points[:: len(points) // 3000]
     if plane is not None:
         up = plane[:3]
         heights = points @ up + plane[3]
         flat = points - np.outer(points @ up, up)
         centred = flat - flat.mean(axis=0)
         _, _, vt = np.linalg.svd(centred, full_matrices=False)
-        along = centred @ vt[:2].T
+        along = centred @ vt[:2].T  # (N, 2) footprint coordinates, major axis first
         lo, hi = np.percentile(along, [2, 98], axis=0)
-        footprint = np.sort(hi - lo)[::-1]
+        footprint = hi - lo
         extent = np.array([footprint[0], footprint[1], np.percentile(heights, 98)])
     else:
         centred = points - points.mean(axis=0)
         _, _, vt = np.linalg.svd(centred, full_matrices=False)
         lo, hi = np.percentile(centred @ vt.T, [2, 98], axis=0)
-        extent = np.sort(hi - lo)[::-1]
+        extent = hi - lo
     dims = np.sort(extent)[::-1]
     if plane is not None and extent[2] < 0.35 * extent[0] and extent[2] < 0.04:
         return "flat object", extent
@@ -978,27 +1094,49 @@ def shape_name(points: np.ndarray, normals: np.ndarray, plane: np.ndarray | None
         return "object", extent
     # Share of normals within 12 degrees of one of three dominant directions (greedy modes).
     cos_tol = np.cos(np.radians(12.0))
-    rng_free = n[:: max(1, len(n) // 400)]  # a deterministic subsample keeps this O(N)
-    remaining = np.ones(len(rng_free), bool)
+    sample = n[:: max(1, len(n) // 400)]  # a deterministic subsample keeps this O(N)
+    remaining = np.ones(len(sample), bool)
     covered = 0
     for _ in range(3):
         if not remaining.any():
             break
-        candidates = rng_free[remaining]
+        candidates = sample[remaining]
         close = (candidates @ candidates.T) > cos_tol
         best = int(np.argmax(close.sum(axis=1)))
-        members = (rng_free @ candidates[best]) > cos_tol
+        members = (sample @ candidates[best]) > cos_tol
         covered += int((members & remaining).sum())
         remaining &= ~members
-    if covered / len(rng_free) > 0.75:
+    if covered / len(sample) > 0.75:
         return "box", extent
-    side = n if plane is None else n[np.abs(n @ plane[:3]) < np.cos(np.radians(25.0))]
-    if len(side) < 20:
-        return "object", extent
-    moments = np.linalg.eigvalsh(side.T @ side / len(side))  # ascending
-    if moments[0] < 0.12 * moments[2]:
-        return "cylinder", extent
-    return "round object", extent
+
+    # Curved: which primitive explains the visible surface best, relative to its size.
+    largest = float(dims[0])
+    fits: dict[str, float] = {}
+    _, radius, rms = fit_sphere(points)
+    if 0.25 * largest <= radius <= 0.8 * largest:
+        fits["round object"] = rms / radius
+    if plane is not None:
+        # The wall of a standing can, without its top cap (the points at its full height).
+        side = heights < extent[2] - max(0.01, 0.1 * extent[2])
+        if side.sum() >= 10:
+            _, radius, rms = fit_circle(along[side])
+            if radius <= 0.8 * max(extent[0], extent[1]) and radius > 0:
+                fits["cylinder"] = rms / radius
+        across = np.column_stack([along[:, 1], heights])
+        _, radius, rms = fit_circle(across)
+        if 0 < radius <= 0.8 * max(extent[1], extent[2]) and extent[0] > 1.3 * 2 * radius:
+            fits["cylinder"] = min(fits.get("cylinder", np.inf), rms / radius)
+    name = min(fits, key=fits.get) if fits else None
+    if name is not None and fits[name] < 0.12:
+        return name, extent
+    # No primitive fits well (a leaning or partly hidden object): normals that all lie near one
+    # great circle (perpendicular to one axis) still say "cylinder".
+    side_normals = n if plane is None else n[np.abs(n @ plane[:3]) < np.cos(np.radians(25.0))]
+    if len(side_normals) >= 20:
+        moments = np.linalg.eigvalsh(side_normals.T @ side_normals / len(side_normals))  # ascending
+        if moments[0] < 0.12 * moments[2]:
+            return "cylinder", extent
+    return "object", extent
 
 
 def _describe_objects(
@@ -1042,6 +1180,7 @@ def _describe_objects(
                 colour=dominant_colour(rgb[box][mask]),
                 shape=shape,
                 extent=extent,
+                rgb=lit_colour(rgb[box][mask]),
             )
         )
     return objects
@@ -1059,7 +1198,7 @@ def _confidence(mask: np.ndarray, labels: np.ndarray, geometric_edges: np.ndarra
     outline = mask & ~cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     ring = cv2.dilate(outline.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~mask
     other = ring & (labels > 0)
-    strong_neighbour = geometric_edges | cv2.dilate(geometric_edges.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    strong_neighbour = cv2.dilate(geometric_edges.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     weak = other & ~strong_neighbour
     strength = 1.0 - 0.6 * weak.sum() / max(1, ring.sum())
     size = 1.0 - np.exp(-area / (6.0 * min_pixels))

@@ -110,8 +110,18 @@ def test_no_table_plane_is_reported(segmenter):
 # ------------------------------------------------------------------------- prompt matching
 
 
+_LIT_RGB = {"red": (190, 35, 35), "yellow": (225, 200, 50), "orange": (235, 125, 30), "grey": (120, 120, 125)}
+
+
 def _object(colour: str, shape: str) -> TabletopObject:
-    return TabletopObject(mask=np.zeros((2, 2), bool), score=0.9, colour=colour, shape=shape, extent=np.zeros(3))
+    return TabletopObject(
+        mask=np.zeros((2, 2), bool),
+        score=0.9,
+        colour=colour,
+        shape=shape,
+        extent=np.zeros(3),
+        rgb=np.array(_LIT_RGB.get(colour, (128, 128, 128)), float),
+    )
 
 
 @pytest.mark.parametrize(
@@ -122,12 +132,23 @@ def _object(colour: str, shape: str) -> TabletopObject:
         ("orange", "orange", "round object", "green apple"),
         ("grey metal can", "grey", "cylinder", "white can"),
         ("dark red marker", "red", "elongated object", "red box"),
+        ("green orange", "green", "round object", "orange box"),  # the fruit, in green
     ],
 )
 def test_prompt_similarity_prefers_the_matching_description(text, colour, shape, better_than):
     obj = _object(colour, shape)
     assert prompt_similarity(text, obj) > prompt_similarity(better_than, obj)
     assert prompt_similarity(text, obj) > 0
+
+
+def test_measured_colour_tells_cyan_from_blue_and_magenta_from_pink():
+    cyan_can = TabletopObject(np.zeros((2, 2), bool), 0.9, "blue", "cylinder", np.zeros(3), np.array([40.0, 185, 195]))
+    blue_box = TabletopObject(np.zeros((2, 2), bool), 0.9, "blue", "box", np.zeros(3), np.array([35.0, 75, 195]))
+    magenta = TabletopObject(np.zeros((2, 2), bool), 0.9, "pink", "box", np.zeros(3), np.array([205.0, 50, 150]))
+    assert prompt_similarity("cyan peach", cyan_can) > prompt_similarity("cyan peach", blue_box)
+    assert prompt_similarity("magenta sponge", magenta) == pytest.approx(prompt_similarity("pink sponge", magenta))
+    prompts = [ObjectPrompt(text="blue power drill"), ObjectPrompt(text="cyan peach")]
+    assert assign_prompts([cyan_can, blue_box], prompts) == [1, 0]
 
 
 def test_assignment_is_one_to_one_and_skips_misfits():
@@ -137,3 +158,20 @@ def test_assignment_is_one_to_one_and_skips_misfits():
     assert sorted(i for i in assigned if i is not None) == [0, 2]
     assert assigned[2] == 2
     assert assigned.count(None) == 1
+
+
+# ------------------------------------------------------------------------- benchmark scenes
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [21, 24, 26])
+def test_benchmark_scene_masks(seed, segmenter):
+    """YCB clutter from the benchmark generator (touching, leaning, occluding objects)."""
+    scenes = pytest.importorskip("scenecomplete.benchmark.scenes")
+    sample = scenes.generate_scene(seed).to_sample()
+    result = segmenter.segment(sample.frame, [])
+    truths = [obj.visible_mask for obj in sample.ground_truth.objects]
+    best = [max((mask_iou(s.mask, t) for s in result.segments), default=0.0) for t in truths]
+    assert plane_angle_deg(result.table_plane, sample.ground_truth.table_plane) < 2.0
+    assert np.mean(best) >= 0.8, best
+    assert len(result.segments) <= len(truths) + 1

@@ -4,13 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from tests.backends.classical.tabletop_scenes import (
-    cluttered_scene,
-    empty_table_scene,
-    flush_boxes_scene,
-    no_plane_scene,
-    wall_scene,
-)
 
 from scenecomplete.backends.classical.tabletop import (
     TabletopParams,
@@ -23,6 +16,13 @@ from scenecomplete.backends.classical.tabletop import (
 from scenecomplete.geometry.plane import plane_angle_deg
 from scenecomplete.model import RGBDFrame
 from scenecomplete.stages.shared import mask_iou
+from tests.backends.classical.tabletop_scenes import (
+    cluttered_scene,
+    empty_table_scene,
+    flush_boxes_scene,
+    no_plane_scene,
+    wall_scene,
+)
 
 
 @pytest.fixture(scope="module")
