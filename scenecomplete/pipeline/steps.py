@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 import numpy as np
 
 from scenecomplete.errors import InputError
-from scenecomplete.model import FrameRef, ObjectMask, Pose, RGBDFrame
+from scenecomplete.model import ArtifactRef, FrameRef, ObjectMask, Pose, RGBDFrame
 from scenecomplete.pipeline.results import (
     EnumerateResult,
     GenerateResult,
@@ -96,6 +97,16 @@ def step_digest(config: BackendConfig, *args: Any) -> str:
     )
 
 
+def result_key(config: BackendConfig, *args: Any) -> str:
+    """Where a step call's ``result.json`` lives (``args`` as for :func:`step_digest`)."""
+    return artifact_key(config.stage, config.name, step_digest(config, *args), "result.json")
+
+
+def is_stored(store: ArtifactStore, config: BackendConfig, *args: Any) -> bool:
+    """True when the store already holds this step call's result (running it would only read it)."""
+    return store.exists(result_key(config, *args))
+
+
 def _run_cached(
     store: ArtifactStore,
     config: BackendConfig,
@@ -116,6 +127,32 @@ def _run_cached(
 
 # ---------------------------------------------------------------------------- loading
 
+_DECODED_CAPACITY = 512
+_decoded: "OrderedDict[tuple[str, str, str], np.ndarray]" = OrderedDict()
+_decoded_lock = threading.Lock()
+
+
+def _read(store: ArtifactStore, ref: ArtifactRef, kind: str) -> np.ndarray:
+    """Decode an image, mask or array artifact, reusing earlier decodes in this process.
+
+    Artifacts are immutable and named by their content hash, so a decoded copy can be shared:
+    every per-object step reads the same frame and masks, and decoding dominated their cost.
+    The shared copy is read-only, so a backend cannot change it for the next caller.
+    """
+    key = (store.url, ref.sha256, kind)
+    with _decoded_lock:
+        if key in _decoded:
+            _decoded.move_to_end(key)
+            return _decoded[key]
+    value = {"image": store.get_image, "mask": store.get_mask, "array": store.get_array}[kind](ref)
+    value.setflags(write=False)
+    with _decoded_lock:
+        _decoded[key] = value
+        while len(_decoded) > _DECODED_CAPACITY:
+            _decoded.popitem(last=False)
+    return value
+
+
 
 def ingest_frame(store: ArtifactStore, frame: RGBDFrame) -> FrameRef:
     """Copy a frame into the store by content (RGB as PNG, depth as float32 metres NPY)."""
@@ -127,10 +164,10 @@ def ingest_frame(store: ArtifactStore, frame: RGBDFrame) -> FrameRef:
 
 
 def load_frame(store: ArtifactStore, ref: FrameRef) -> RGBDFrame:
-    depth = store.get_array(ref.depth)
+    depth = _read(store, ref.depth, "array")
     if depth.dtype != np.float32:
         raise InputError(store.uri(ref.depth.key), f"stored depth must be float32, got {depth.dtype}")
-    return RGBDFrame(ref.scene_id, store.get_image(ref.rgb), depth, ref.intrinsics, source=ref.source)
+    return RGBDFrame(ref.scene_id, _read(store, ref.rgb, "image"), depth, ref.intrinsics, source=ref.source)
 
 
 def _frame_inputs(ref: FrameRef) -> list[str]:
@@ -141,7 +178,7 @@ def load_context(store: ArtifactStore, frame_ref: FrameRef, segmentation: Segmen
     frame = load_frame(store, frame_ref)
     masks = np.zeros((len(segmentation.masks), *frame.shape), dtype=bool)
     for mask in segmentation.masks:
-        masks[mask.object_index] = store.get_mask(mask.mask)
+        masks[mask.object_index] = _read(store, mask.mask, "mask")
     plane = None if segmentation.table_plane is None else np.asarray(segmentation.table_plane, dtype=np.float64)
     return SceneContext(frame=frame, table_plane=plane, masks=masks)
 
@@ -151,7 +188,9 @@ def load_generation_input(
 ) -> GenerationInput:
     context = load_context(store, frame_ref, segmentation)
     amodal = AmodalView(
-        mask=store.get_mask(inpainted.amodal_mask), rgb=store.get_image(inpainted.amodal_rgb), crop=inpainted.crop
+        mask=_read(store, inpainted.amodal_mask, "mask"),
+        rgb=_read(store, inpainted.amodal_rgb, "image"),
+        crop=inpainted.crop,
     )
     index = inpainted.object_index
     points = lift_mask(context.frame.depth, context.frame.intrinsics, context.masks[index])
