@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from typing import Annotated, Optional
 
@@ -25,6 +26,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 console = Console(stderr=True)
+DEFAULT_WORKERS = min(4, os.cpu_count() or 1)
 stdout = Console()
 
 
@@ -85,6 +87,7 @@ def run(
     layout: Annotated[Optional[str], typer.Option(help="Reader to use; detected if omitted.")] = None,
     config: Annotated[Optional[str], typer.Option(help="YAML file of per-stage backend settings.")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one setting: stage.field=value.")] = None,
+    workers: Annotated[int, typer.Option(help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
 ) -> None:
     """Reconstruct every frame of INPUT in this process (no Prefect server needed).
 
@@ -109,7 +112,7 @@ def run(
             for scene_id in scene_ids:
                 progress.update(bar, description=f"scene {scene_id}")
                 try:
-                    manifest = reconstruct_frame(reader.read(scene_id).frame, pipeline, store)
+                    manifest = reconstruct_frame(reader.read(scene_id).frame, pipeline, store, workers=workers)
                 except SceneCompleteError as error:
                     failed += 1
                     console.print(f"[red]scene {scene_id} failed:[/] {error}")
@@ -133,6 +136,7 @@ def benchmark(
     profile: Annotated[str, typer.Option(help="Profile of the pipeline method.")] = "classical",
     seeds: Annotated[int, typer.Option(help="Hypotheses per object for the pipeline method.")] = 4,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
+    workers: Annotated[int, typer.Option(help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
 ) -> None:
     """Score methods on a benchmark set: MIoU, CD, MMD-EMD, GC, per object and per category.
 
@@ -154,7 +158,7 @@ def benchmark(
                 progress.update(bar, description=f"scene {scene_id}", advance=1)
 
             summary = run_benchmark(Path(out), dataset_url=dataset, methods=methods, profile=profile, seeds=seeds,
-                                    limit=limit, progress=advance)
+                                    limit=limit, progress=advance, workers=workers)
     except SceneCompleteError as error:
         _fail(error)
     out_table = Table(title=f"{summary['scenes']} scene(s) — {out}/report.md")
@@ -187,7 +191,8 @@ def demo(
             dataset = ensure_default_set(root / "input", seeds=[seed])
         with console.status("reconstructing and scoring"):
             summary = run_benchmark(
-                root, dataset_url=str(dataset), methods=["partial", "hull_extrude", "pipeline"], seeds=seeds, limit=1
+                root, dataset_url=str(dataset), methods=["partial", "hull_extrude", "pipeline"], seeds=seeds, limit=1,
+                workers=DEFAULT_WORKERS,
             )
     except SceneCompleteError as error:
         _fail(error)

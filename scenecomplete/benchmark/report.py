@@ -29,7 +29,11 @@ def write_report(out_dir: Path, summary: dict[str, Any], per_scene: list[dict[st
         "# SceneComplete benchmark",
         "",
         f"Dataset: `{summary['dataset']}` — {summary['scenes']} scene(s)."
-        + (f" Pipeline profile `{summary['profile']}`, {summary['seeds']} seed(s)." if summary.get("profile") else ""),
+        + (
+            f" Pipeline profile `{summary['profile']}`, {summary['seeds']} seed(s), {summary.get('workers', 1)} thread(s)."
+            if summary.get("profile")
+            else ""
+        ),
         "",
         "| Method | MIoU ↑ | CD ×1e4 ↓ | MMD-EMD ×1e2 ↓ | GC % ↓ | objects | s / scene (method) | s / scene (metrics) |",
         "|---|---|---|---|---|---|---|---|",

@@ -70,18 +70,21 @@ def _category(name: str) -> str:
 class PipelineMethod:
     """The pipeline as a benchmark method; also yields the seed-0-only scene for comparison."""
 
-    def __init__(self, out_dir: Path, profile: str, seeds: int, overrides: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self, out_dir: Path, profile: str, seeds: int, overrides: dict[str, Any] | None = None, workers: int = 1
+    ) -> None:
         from scenecomplete.pipeline.config import load_pipeline_config
         from scenecomplete.storage import ArtifactStore
 
         self.config = load_pipeline_config(profile, seeds=seeds, overrides=overrides)
         self.store = ArtifactStore(str(out_dir / "pipeline-store"))
         self.last_timings: dict[str, float] = {}
+        self.workers = workers
 
     def __call__(self, sample: SceneSample) -> dict[str, Reconstruction]:
         from scenecomplete.pipeline.runner import reconstruct_frame
 
-        manifest = reconstruct_frame(sample.frame, self.config, self.store)
+        manifest = reconstruct_frame(sample.frame, self.config, self.store, workers=self.workers)
         self.last_timings = {t.stage: t.seconds for t in manifest.timings}
         plane = None
         chosen, seed0, masks = [], [], []
@@ -114,6 +117,7 @@ def run_benchmark(
     metrics: MetricsConfig | None = None,
     progress: Callable[[str], None] | None = None,
     previews: int = 3,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Score ``methods`` on every frame; write results under ``out_dir``; return the aggregate."""
     from scenecomplete.benchmark import report
@@ -124,7 +128,7 @@ def run_benchmark(
     reader = open_dataset(dataset_url, layout)
     scene_ids = reader.scene_ids()[: limit or None]
     metrics = metrics or MetricsConfig()
-    pipeline = PipelineMethod(out_dir, profile, seeds) if "pipeline" in methods else None
+    pipeline = PipelineMethod(out_dir, profile, seeds, workers=workers) if "pipeline" in methods else None
     per_scene: list[dict[str, Any]] = []
     for position, scene_id in enumerate(scene_ids):
         if progress:
@@ -142,6 +146,7 @@ def run_benchmark(
         scenes=len(per_scene),
         profile=profile if pipeline else None,
         seeds=seeds if pipeline else None,
+        workers=workers if pipeline else None,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     )
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))

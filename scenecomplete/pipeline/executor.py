@@ -2,14 +2,14 @@
 
 ``submit`` starts a step and returns a handle; handles may be passed as arguments to later
 ``submit`` calls (the executor resolves them, Prefect turns them into dependencies); ``result``
-waits for one. The in-process executor runs each step at once, in this thread, timing it.
+waits for one. The in-process executor runs steps in this process: one at a time, or on a
+small thread pool so that a scene's independent objects and seeds overlap.
 """
 
 from __future__ import annotations
 
-import time
-from collections import defaultdict
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Protocol
 
 
@@ -21,19 +21,41 @@ class Executor(Protocol):
         """Wait for a handle and return its value (re-raising the step's exception)."""
 
 
-class InProcessExecutor:
-    """Runs steps immediately in the calling thread; records wall time per stage."""
+def _resolve(value: Any) -> Any:
+    if isinstance(value, Future):
+        return value.result()
+    if isinstance(value, list):
+        return [_resolve(v) for v in value]
+    return value
 
-    def __init__(self) -> None:
-        self.seconds: dict[str, float] = defaultdict(float)
-        self.calls: dict[str, int] = defaultdict(int)
+
+class InProcessExecutor:
+    """Runs steps in this process.
+
+    With ``workers=1`` each step runs at once in the calling thread. With more, steps run on a
+    thread pool; the graph submits in dependency order and the pool is first-in first-out, so a
+    step only ever waits on steps that started before it (no deadlock). The heavy parts of the
+    classical backends (Open3D, Embree, OpenCV, BLAS) release the GIL.
+    """
+
+    def __init__(self, workers: int = 1) -> None:
+        self.workers = workers
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="scene-step") if workers > 1 else None
 
     def submit(self, stage: str, fn: Callable[..., Any], *args: Any, label: str) -> Any:
-        started = time.perf_counter()
-        value = fn(*args)
-        self.seconds[stage] += time.perf_counter() - started
-        self.calls[stage] += 1
-        return value
+        if self._pool is None:
+            return fn(*args)
+        return self._pool.submit(lambda: fn(*(_resolve(a) for a in args)))
 
     def result(self, handle: Any) -> Any:
-        return handle
+        return _resolve(handle)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+
+    def __enter__(self) -> "InProcessExecutor":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

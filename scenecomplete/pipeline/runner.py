@@ -10,6 +10,12 @@ from scenecomplete.pipeline.steps import ingest_frame
 from scenecomplete.storage import ArtifactStore
 
 
-def reconstruct_frame(frame: RGBDFrame, config: PipelineConfig, store: ArtifactStore) -> SceneManifest:
-    """Store the frame, run the scene graph in-process, return the committed manifest."""
-    return reconstruct_scene(ingest_frame(store, frame), config, store, InProcessExecutor())
+def reconstruct_frame(
+    frame: RGBDFrame, config: PipelineConfig, store: ArtifactStore, *, workers: int = 1
+) -> SceneManifest:
+    """Store the frame, run the scene graph in-process, return the committed manifest.
+
+    ``workers`` > 1 overlaps independent objects and seeds on a thread pool.
+    """
+    with InProcessExecutor(workers) as executor:
+        return reconstruct_scene(ingest_frame(store, frame), config, store, executor)

@@ -76,3 +76,14 @@ def test_empty_table_gives_an_empty_reconstruction(store):
     assert manifest.objects == ()
     assert "empty table" in manifest.message
     assert store.read_manifest("empty") == manifest
+
+
+def test_thread_pool_gives_the_same_scene(store):
+    sequential = reconstruct_frame(box_frame(), _config(seeds=3), store)
+    other = ArtifactStore(f"memory://graph-{uuid.uuid4().hex}")
+    parallel = reconstruct_frame(box_frame(), _config(seeds=3), other, workers=2)
+    assert [o.pose for o in parallel.objects] == [o.pose for o in sequential.objects]
+    assert [[h.provenance.seed for h in o.hypotheses] for o in parallel.objects] == [
+        [h.provenance.seed for h in o.hypotheses] for o in sequential.objects
+    ]
+    assert _calls(parallel) == _calls(sequential)
