@@ -8,8 +8,7 @@ from typing import Any
 import numpy as np
 
 from scenecomplete.benchmark.baselines import LABELS
-from scenecomplete.geometry.raycast import render_instances
-from scenecomplete.pipeline.export import PALETTE
+from scenecomplete.pipeline.export import instance_panel
 from scenecomplete.storage.codecs import encode_png
 
 
@@ -111,17 +110,6 @@ def _plots(out_dir: Path, summary: dict[str, Any], per_scene: list[dict[str, Any
         plt.close(figure)
 
 
-def _render_panel(meshes, intrinsics, background: np.ndarray) -> np.ndarray:
-    panel = (background * 0.3).astype(np.uint8)
-    if not meshes:
-        return panel
-    result = render_instances(meshes, intrinsics)
-    hit = result.instance >= 0
-    shade = np.clip(np.abs(result.normals[..., 2]), 0.25, 1.0)[..., None]
-    panel[hit] = (PALETTE[result.instance[hit] % len(PALETTE)] * shade[hit]).astype(np.uint8)
-    return panel
-
-
 def depth_colour(depth: np.ndarray) -> np.ndarray:
     import cv2
 
@@ -139,9 +127,9 @@ def write_preview(path: Path, sample, reconstructions: dict[str, Any]) -> None:
     """Input RGB, depth, ground truth and each method's reconstruction, rendered from the camera."""
     frame = sample.frame
     gt = [o.mesh_in_camera() for o in sample.ground_truth.objects]
-    panels = [np.asarray(frame.rgb), depth_colour(np.asarray(frame.depth)), _render_panel(gt, frame.intrinsics, frame.rgb)]
+    panels = [np.asarray(frame.rgb), depth_colour(np.asarray(frame.depth)), instance_panel(gt, frame.intrinsics, frame.rgb)]
     for recon in reconstructions.values():
-        panels.append(_render_panel(recon.meshes, frame.intrinsics, frame.rgb))
+        panels.append(instance_panel(recon.meshes, frame.intrinsics, frame.rgb))
     row = np.concatenate(panels, axis=1)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(encode_png(row))

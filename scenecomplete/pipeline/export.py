@@ -155,22 +155,29 @@ def scene_glb(meshes: Sequence[tuple[int, str, object, np.ndarray]]) -> bytes:
     return scene.export(file_type="glb")
 
 
+def instance_panel(meshes: Sequence[object], intrinsics, background: np.ndarray, colour_index: Sequence[int] | None = None) -> np.ndarray:
+    """Camera-frame meshes rendered over a darkened ``background``, one palette colour each."""
+    from scenecomplete.geometry.render import render_meshes
+
+    panel = (np.asarray(background) * 0.35).astype(np.uint8)
+    if not meshes:
+        return panel
+    result = render_meshes(list(meshes), intrinsics)
+    hit = result.instance >= 0
+    indices = np.asarray(colour_index if colour_index is not None else range(len(meshes)))
+    colours = PALETTE[indices % len(PALETTE)]
+    shade = np.clip(result.shading, 0.25, 1.0)[..., None]
+    panel[hit] = (colours[result.instance[hit]] * shade[hit]).astype(np.uint8)
+    return panel
+
+
 def preview_image(store: ArtifactStore, frame_ref: FrameRef, meshes: Sequence[tuple[int, str, object, np.ndarray]]) -> np.ndarray:
     """Input RGB beside the reconstruction rendered from the camera, shaded, one colour per object."""
-    from scenecomplete.geometry.raycast import render_instances
-
     rgb = store.get_image(frame_ref.rgb)
     placed = []
     for _, _, mesh, pose in meshes:
         m = mesh.copy()
         m.apply_transform(pose)
         placed.append(m)
-    render = rgb.copy()
-    if placed:
-        result = render_instances(placed, frame_ref.intrinsics)
-        hit = result.instance >= 0
-        shade = np.clip(np.abs(result.normals[..., 2]), 0.25, 1.0)[..., None]
-        colours = PALETTE[[m[0] % len(PALETTE) for m in meshes]]
-        render = (rgb * 0.35).astype(np.uint8)
-        render[hit] = (colours[result.instance[hit]] * shade[hit]).astype(np.uint8)
+    render = instance_panel(placed, frame_ref.intrinsics, rgb, [index for index, *_ in meshes])
     return np.concatenate([rgb, render], axis=1)
