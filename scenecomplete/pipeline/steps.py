@@ -180,7 +180,8 @@ def load_context(store: ArtifactStore, frame_ref: FrameRef, segmentation: Segmen
     for mask in segmentation.masks:
         masks[mask.object_index] = _read(store, mask.mask, "mask")
     plane = None if segmentation.table_plane is None else np.asarray(segmentation.table_plane, dtype=np.float64)
-    return SceneContext(frame=frame, table_plane=plane, masks=masks)
+    prompts = tuple(mask.prompt for mask in sorted(segmentation.masks, key=lambda m: m.object_index))
+    return SceneContext(frame=frame, table_plane=plane, masks=masks, prompts=prompts)
 
 
 def load_generation_input(

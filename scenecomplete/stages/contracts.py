@@ -27,11 +27,14 @@ class SceneContext:
         table_plane: ``(4,)`` plane ``n . x + d = 0`` in the camera frame, normal towards the
             camera side (up), or None when no table was found.
         masks: ``(K, H, W)`` bool visible masks of all K segmented objects, in object order.
+        prompts: the K objects' text prompts, in the same order (a text-guided inpainter
+            or generator conditions on them).
     """
 
     frame: RGBDFrame
     table_plane: np.ndarray | None
     masks: np.ndarray
+    prompts: tuple[ObjectPrompt, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)

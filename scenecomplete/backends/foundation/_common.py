@@ -345,6 +345,35 @@ class TorchBackendConfig(BackendConfig):
         return params
 
 
+def find_local_dir(
+    value: str | None, *, owner: str, folder: str, markers: tuple[str, ...], what: str, how_to_get: str
+) -> Path:
+    """A local model folder holding every file in ``markers``: the field's value, else
+    ``$SCENECOMPLETE_WEIGHTS_DIR/<folder>``. Missing is a :class:`BackendUnavailable` that names
+    the field, the expected place, the missing files and how to get them.
+
+    For folders that are not Hugging Face model folders (a diffusers pipeline, a checkpoint
+    folder, a code clone), which :func:`resolve_weights` cannot look up in the hub cache.
+    """
+    root = os.environ.get(WEIGHTS_ROOT_ENV)
+    if value:
+        path = Path(value).expanduser()
+        where = f"{owner} = {str(path)!r}"
+    elif root:
+        path = Path(root).expanduser() / folder
+        where = f"{path} (${WEIGHTS_ROOT_ENV}/{folder}; set {owner} to use another folder)"
+    else:
+        raise BackendUnavailable(
+            f"{what} not found: set {owner} to its folder, or ${WEIGHTS_ROOT_ENV} to a folder holding {folder}/. {how_to_get}"
+        )
+    if not path.is_dir():
+        raise BackendUnavailable(f"{what}: {where} does not exist. {how_to_get}")
+    missing = [marker for marker in markers if not (path / marker).exists()]
+    if missing:
+        raise BackendUnavailable(f"{what}: {where} lacks {', '.join(missing)}. {how_to_get}")
+    return path
+
+
 # ---------------------------------------------------------------------------- model cache
 
 _models: "OrderedDict[Hashable, Any]" = OrderedDict()  # least recently used first
