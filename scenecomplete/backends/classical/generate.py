@@ -3,15 +3,22 @@
 Each seed picks a candidate family (``families[seed % len(families)]``) and, on later rounds
 through the list (``seed // len(families)``), a different initialisation or prior of that
 family, so the seeds of one object are genuinely different hypotheses for the select stage.
-Seed 0 is the best default family. Every family proposes an occupancy in a voxel grid standing
-on the table; the shared finishing step carves it by what the camera saw empty, keeps it above
-the table, keeps the observed surface inside it, and closes it with marching cubes (see
+Every family proposes an occupancy in a voxel grid standing on the table; the shared finishing
+step carves it by what the camera saw empty, keeps it above the table (or the object it is
+stacked on), keeps the observed surface inside it, and closes it with marching cubes (see
 :mod:`scenecomplete.backends.classical.shapes`).
+
+The default order puts the best family first (seed 0, ``auto``: a wall-thickness shell for
+what looks thin-walled — a vessel seen into, a plate, a lid — and the best superquadric for
+everything else), then the most different plausible alternatives: the carved footprint
+extrusion (seed 1), ``auto``'s runner-up (seed 2: the other side of its decision, or the next
+superquadric orientation), mirror symmetry, revolution and the visual hull.
 """
 
 from __future__ import annotations
 
-from typing import Callable, ClassVar
+from collections.abc import Callable
+from typing import ClassVar
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -19,7 +26,7 @@ from pydantic import Field, field_validator
 from scenecomplete.backends.classical.shapes.extrusion import extrusion_occupancy
 from scenecomplete.backends.classical.shapes.freespace import free_space_from_depth
 from scenecomplete.backends.classical.shapes.revolution import revolution_occupancy
-from scenecomplete.backends.classical.shapes.shell import cavity_fraction, shell_occupancy
+from scenecomplete.backends.classical.shapes.shell import is_thin_walled, shell_occupancy
 from scenecomplete.backends.classical.shapes.superquadric import superquadric_occupancy
 from scenecomplete.backends.classical.shapes.symmetry import symmetry_occupancy
 from scenecomplete.backends.classical.shapes.visualhull import visual_hull_occupancy
@@ -43,19 +50,26 @@ _THICKNESSES = (1.0, 0.7, 1.4)
 _WALLS = (0.005, 0.008, 0.0035)
 _MAX_OTHER_POINTS = 30000
 """The other objects' points that find what an object is stacked on (a fixed subset)."""
-_VESSEL_CAVITY_FRACTION = 0.09
-"""Above this fraction of cavity points (see :func:`cavity_fraction`) an object is a vessel."""
 
 
 def _auto(observation: Observation, round_: int) -> np.ndarray:
-    # The default: a vessel (its inside is visible) gets a shell, everything else a superquadric.
-    if cavity_fraction(observation) > _VESSEL_CAVITY_FRACTION:
+    # The default: a vessel, plate or lid gets a shell, everything else a superquadric.
+    if is_thin_walled(observation):
         return shell_occupancy(observation, thickness=_WALLS[round_ % 3])
     return superquadric_occupancy(observation, rank=round_)
 
 
+def _runner_up(observation: Observation, round_: int) -> np.ndarray:
+    # What "auto" would propose had its choice gone the other way: a solid superquadric for a
+    # thin-walled-looking object, else the next-best superquadric orientation.
+    if is_thin_walled(observation):
+        return superquadric_occupancy(observation, rank=round_)
+    return superquadric_occupancy(observation, rank=round_ + 1)
+
+
 FAMILIES: dict[str, Proposal] = {
     "auto": _auto,
+    "runner_up": _runner_up,
     "superquadric": lambda obs, r: superquadric_occupancy(obs, rank=r),
     "revolution": lambda obs, r: revolution_occupancy(obs, radius_scale=_RADIUS_SCALES[r % 3]),
     "symmetry": lambda obs, r: symmetry_occupancy(obs, rank=r),
@@ -74,15 +88,19 @@ class ClassicalGenerateConfig(BackendConfig):
     version: ClassVar[str] = "1"
 
     families: tuple[str, ...] = Field(
-        default=("auto", "extrusion", "symmetry", "revolution", "visual_hull", "superquadric", "shell"),
+        default=("auto", "extrusion", "runner_up", "symmetry", "revolution", "visual_hull"),
         description="Families by seed: seed s uses families[s % len]; the first is the default (seed 0).",
     )
-    free_margin: float = Field(default=0.005, gt=0, description="Metres a point must lie in front of the seen depth to be empty.")
-    cells_across: int = Field(default=36, ge=8, le=128, description="Voxels across the object's largest observed dimension.")
+    free_margin: float = Field(
+        default=0.005, gt=0, description="Metres a point must lie in front of the seen depth to be empty."
+    )
+    cells_across: int = Field(
+        default=36, ge=8, le=128, description="Voxels across the object's largest observed dimension."
+    )
     min_voxel: float = Field(default=0.0025, gt=0, description="Smallest voxel edge, metres.")
     max_voxel: float = Field(default=0.008, gt=0, description="Largest voxel edge, metres.")
-    back_extent: float = Field(default=1.0, gt=0, description="How deep the hidden back may be, in object sizes.")
-    max_faces: int = Field(default=6000, ge=100, description="Meshes with more faces are decimated (kept closed).")
+    back_extent: float = Field(default=0.8, gt=0, description="How deep the hidden back may be, in object sizes.")
+    max_faces: int = Field(default=5000, ge=100, description="Meshes with more faces are decimated (kept closed).")
 
     @field_validator("families")
     @classmethod
@@ -92,7 +110,7 @@ class ClassicalGenerateConfig(BackendConfig):
             raise ValueError(f"unknown families {unknown} (known: {', '.join(FAMILIES)})")
         return value
 
-    def build(self) -> "ClassicalGenerator":
+    def build(self) -> ClassicalGenerator:
         return ClassicalGenerator(self)
 
 

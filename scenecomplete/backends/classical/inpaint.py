@@ -50,7 +50,7 @@ class ClassicalInpaintConfig(BackendConfig):
     )
     inpaint_radius: int = Field(default=3, ge=1, description="Neighbourhood radius of cv2.inpaint, pixels.")
 
-    def build(self) -> "ClassicalInpainter":
+    def build(self) -> ClassicalInpainter:
         return ClassicalInpainter(self)
 
 
@@ -131,7 +131,7 @@ def complete_mask(own: np.ndarray, hidden: np.ndarray, seed: int, *, max_growth:
         rng = np.random.default_rng(seed)
         ys, xs = np.nonzero(own)
         size = max(np.ptp(xs), np.ptp(ys)) + 1
-        steps = max(1, int(round(rng.uniform(0.1, max_growth) * size)))
+        steps = max(1, round(float(rng.uniform(0.1, max_growth)) * size))
         # Geodesic growth: only through hidden pixels, so it follows the occluder's shape.
         grown = ndimage.binary_dilation(own, np.ones((3, 3), bool), iterations=steps, mask=allowed)
         grown = _convex_hull_mask(grown)

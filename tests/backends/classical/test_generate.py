@@ -10,13 +10,13 @@ import numpy as np
 import open3d as o3d
 import pytest
 import trimesh
-from tests.backends.classical.tabletop_scenes import Primitive, look_at, render
 
 from scenecomplete.backends.classical.generate import FAMILIES, ClassicalGenerateConfig
 from scenecomplete.backends.classical.inpaint import ClassicalInpaintConfig
 from scenecomplete.geometry.camera import backproject
 from scenecomplete.stages.contracts import GenerationInput, Generator, SceneContext
 from scenecomplete.stages.registry import load_backend_config
+from tests.backends.classical.tabletop_scenes import Primitive, look_at, render
 
 EYE_45 = (0.0, -0.45, 0.49)  # 45 degrees above a target 4 cm over the table
 TARGET = (0.0, 0.0, 0.04)

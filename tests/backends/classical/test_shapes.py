@@ -151,7 +151,9 @@ def test_cavity_is_found_in_a_cup_and_not_in_a_box(box_observation):
     eye = (0.0, -0.3, 0.52)  # 60 degrees: looking into the cup
     scene = render([], np.random.default_rng(6), eye=eye, target=TARGET, extra_meshes=[(cup, (40, 160, 60))])
     bare = render([], np.random.default_rng(6), eye=eye, target=TARGET, noise=False)
-    exact = render([], np.random.default_rng(6), eye=eye, target=TARGET, extra_meshes=[(cup, (40, 160, 60))], noise=False)
+    exact = render(
+        [], np.random.default_rng(6), eye=eye, target=TARGET, extra_meshes=[(cup, (40, 160, 60))], noise=False
+    )
     mask = np.abs(exact.frame.depth - bare.frame.depth) > 0.002
     cup_scene = type(scene)(frame=scene.frame, masks=mask[None], table_plane=scene.table_plane, objects=[])
     given = request_for(cup_scene)

@@ -17,6 +17,9 @@ from scipy.optimize import least_squares
 
 from scenecomplete.backends.classical.shapes.volume import Observation
 
+_BAND_VOXELS = 3
+"""Layers this many voxels thick share a radius: enough points per band, still a fine profile."""
+
 
 @dataclass(frozen=True)
 class RevolutionFit:
@@ -40,18 +43,15 @@ def _kasa_circle(xy: np.ndarray) -> tuple[np.ndarray, float]:
 def fit_revolution(observation: Observation, *, radius_scale: float = 1.0, max_points: int = 800) -> RevolutionFit:
     """Fit the axis and radius profile; ``radius_scale`` scales every radius (seed variation)."""
     grid = observation.grid
-    rng = np.random.default_rng(0)
     points = observation.points
     if len(points) > max_points:
-        points = points[rng.choice(len(points), max_points, replace=False)]
+        points = points[np.random.default_rng(0).choice(len(points), max_points, replace=False)]
     _, _, zs = grid.axes()
-    # Layers of about 3 voxels share a radius: enough points per layer, still a fine profile.
-    band = max(1, 3)
+    band = _BAND_VOXELS
     layer = np.clip(np.floor((points[:, 2] - zs[0]) / (grid.voxel * band) + 0.5).astype(int), 0, None)
     used, layer_index = np.unique(layer, return_inverse=True)
     xy = points[:, :2]
     centre0, _ = _kasa_circle(xy)
-    # A visible arc's Kasa circle can sit in front of the true axis; start behind the arc.
     radius0 = np.array([np.median(np.linalg.norm(xy[layer_index == j] - centre0, axis=1)) for j in range(len(used))])
 
     def residuals(params: np.ndarray) -> np.ndarray:

@@ -1,10 +1,14 @@
-"""Thin-walled objects: a shell behind the observed surface, for vessels seen from above.
+"""Thin-walled objects: a shell behind the observed surface, for vessels, plates and lids.
 
 A bowl, a mug or a cup is mostly air: a single view sees into its cavity, and filling that
 shape solid (as every other family does below the observed inner surface) overestimates its
 volume several times. The cavity is recognisable in the cloud: seen from above, part of the
 object's surface lies well below a rim that surrounds it on (nearly) every side, which a solid
 convex object never shows.
+
+Two more thin-walled shapes are recognisable by their proportions: a plate (wide and very
+flat) and a lid (a wide dome whose rim rests on the table: its silhouette's edge is low, where
+a box's or a bowl's is at its top). Solid, each is many times its true volume.
 
 The shell family keeps the voxels within a wall thickness of the observed points and of
 their mirror image about the best symmetry plane (which stands in for the hidden outer wall),
@@ -50,6 +54,41 @@ def cavity_fraction(observation: Observation, *, min_depth: float = 0.015, reach
             highest = np.maximum(highest, padded[ox : ox + nx, oy : oy + ny])
         surrounded += highest > height_map + threshold
     return float(np.mean(surrounded[seen] >= 7))
+
+
+def rim_height_ratio(observation: Observation) -> float:
+    """Median height of the footprint's outline cells over the top height (1 for a box or a
+    bowl seen from above, about 0.5 for a ball, small for a dome resting on its rim)."""
+    grid = observation.grid
+    idx, inside = grid.index(observation.points)
+    idx, heights = idx[inside], observation.points[inside, 2]
+    height_map = np.zeros(grid.shape[:2])
+    np.maximum.at(height_map, (idx[:, 0], idx[:, 1]), heights)
+    seen = ndimage.binary_closing(height_map > 0, np.ones((3, 3), bool), iterations=2) & (height_map > 0)
+    outline = seen & ~ndimage.binary_erosion(seen, np.ones((3, 3), bool), iterations=2)
+    if outline.sum() < 5:
+        return 1.0
+    return float(np.median(height_map[outline]) / max(observation.top, 1e-6))
+
+
+def is_thin_walled(
+    observation: Observation,
+    *,
+    cavity: float = 0.09,
+    wide: float = 0.15,
+    flat: float = 0.2,
+    dome_width: float = 0.12,
+    dome_rim: float = 0.35,
+) -> bool:
+    """Whether the object looks like a vessel (cavity fraction above ``cavity``), a plate
+    (wider than ``wide`` metres, top below ``flat`` times its width) or a lid (wider than
+    ``dome_width``, rim height ratio below ``dome_rim``)."""
+    width = float(np.max(np.ptp(observation.points[:, :2], axis=0)))
+    if width >= wide and observation.top <= flat * width:
+        return True
+    if width >= dome_width and rim_height_ratio(observation) < dome_rim:
+        return True
+    return cavity_fraction(observation) > cavity
 
 
 def shell_occupancy(observation: Observation, *, thickness: float = 0.005) -> np.ndarray:

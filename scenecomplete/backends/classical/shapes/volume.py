@@ -70,10 +70,10 @@ class Observation:
             (0 outside it): a smooth penalty for shapes that bulge into it.
         in_amodal: ``(nx, ny, nz)`` bool, voxels whose centre projects inside the amodal mask.
         observed: ``(nx, ny, nz)`` bool, voxels holding observed points.
-        camera: ``(3,)`` camera centre, frame coordinates.
         floor: ``(nx, ny)`` metres, per grid column the height of what the object rests on:
             0 (the table) except under the object where another object's surface lies below
-            it (the object is stacked on, or leans on, that one).
+            it (the object is stacked on, or leans on, that one), and everywhere the support
+            height when the whole object rests on others (see ``_support_height``).
     """
 
     frame: SupportFrame
@@ -83,7 +83,6 @@ class Observation:
     free_depth: np.ndarray
     in_amodal: np.ndarray
     observed: np.ndarray
-    camera: np.ndarray
     floor: np.ndarray
 
     @property
@@ -135,7 +134,7 @@ def observe(
     *,
     cells_across: int = 36,
     voxel_range: tuple[float, float] = (0.0025, 0.008),
-    back_extent: float = 1.0,
+    back_extent: float = 0.8,
     other_points: np.ndarray | None = None,
 ) -> Observation:
     """Build an object's :class:`Observation`.
@@ -153,6 +152,10 @@ def observe(
         other_points: ``(M, 3)`` camera-frame points of the other objects, for the floor
             (what this object is stacked on); None: the table is the floor everywhere.
     """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if len(points) < 10:
+        raise ValueError(f"too few observed points to complete a shape ({len(points)})")
     frame = support_frame(points, table_plane)
     local = clean_points(frame.to_local(points), frame)
     if len(local) < 10:
@@ -162,8 +165,8 @@ def observe(
     size = float(np.max(high - low))
     voxel = float(np.clip(size / cells_across, *voxel_range))
     pad = 2 * voxel + 0.1 * size
-    lower = np.array([low[0] - pad, low[1] - pad - 0.25 * size, 0.5 * voxel if frame.has_table else low[2] - pad])
-    upper = np.array([high[0] + back_extent * size + pad, high[1] + pad + 0.25 * size, high[2] + pad])
+    lower = np.array([low[0] - pad, low[1] - pad - 0.15 * size, 0.5 * voxel if frame.has_table else low[2] - pad])
+    upper = np.array([high[0] + back_extent * size + pad, high[1] + pad + 0.15 * size, high[2] + pad])
     shape = tuple(int(n) for n in np.ceil((upper - lower) / voxel).astype(int) + 1)
     grid = VoxelGrid(origin=lower, voxel=voxel, shape=shape)  # type: ignore[arg-type]
 
@@ -177,7 +180,8 @@ def observe(
     observed[tuple(idx[inside].T)] = True
     floor = np.zeros(shape[:2])
     if other_points is not None and len(other_points) and frame.has_table:
-        floor = _floor_under(observed, frame.to_local(other_points), grid)
+        others_local = frame.to_local(other_points)
+        floor = np.maximum(_floor_under(observed, others_local, grid), _support_height(local, others_local))
     return Observation(
         frame=frame,
         grid=grid,
@@ -186,9 +190,44 @@ def observe(
         free_depth=free_depth,
         in_amodal=in_amodal,
         observed=observed,
-        camera=frame.camera_center,
         floor=floor,
     )
+
+
+def _support_height(points: np.ndarray, others: np.ndarray, *, grow: float = 0.005) -> float:
+    """Height of the objects an elevated object rests on, 0 when it stands on the table.
+
+    An object whose lowest observed point is well above the table (by 1.5 cm and a quarter of
+    its height) either stands behind something that hides its foot, or rests on other objects.
+    In the second case those objects' surfaces show under its footprint (they stick out from
+    below its edges), not in front of it: points of other objects inside its footprint's
+    convex hull grown by ``grow``, below its lowest point, give the support height (their 75th
+    percentile) when there are at least 10.
+    """
+    from scipy.spatial import ConvexHull, Delaunay, QhullError
+
+    bottom = float(np.quantile(points[:, 2], 0.02))
+    top = float(np.quantile(points[:, 2], 0.98))
+    if bottom < max(0.015, 0.25 * top):
+        return 0.0
+    xy = points[:, :2]
+    low, high = xy.min(axis=0) - grow, xy.max(axis=0) + grow
+    candidates = others[
+        (others[:, 2] > 0.005)
+        & (others[:, 2] < bottom)
+        & np.all((others[:, :2] >= low) & (others[:, :2] <= high), axis=1)
+    ]
+    if len(candidates) < 10:
+        return 0.0
+    try:
+        corners = xy[ConvexHull(xy).vertices]
+    except QhullError:
+        return 0.0
+    centre = corners.mean(axis=0)
+    radial = corners - centre
+    corners = corners + grow * radial / np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
+    under = Delaunay(corners).find_simplex(candidates[:, :2]) >= 0
+    return float(np.quantile(candidates[under, 2], 0.75)) if under.sum() >= 10 else 0.0
 
 
 def _floor_under(observed: np.ndarray, others: np.ndarray, grid: VoxelGrid) -> np.ndarray:
@@ -305,7 +344,9 @@ def _closed_surface(
 def _decimate_closed(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
     import open3d as o3d
 
-    o3d_mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+    o3d_mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces)
+    )
     out = o3d_mesh.simplify_quadric_decimation(target_number_of_triangles=target_faces)
     decimated = trimesh.Trimesh(np.asarray(out.vertices), np.asarray(out.triangles), process=True)
     # Quadric collapse can pinch a thin part into a non-manifold edge: then keep the original.
