@@ -336,9 +336,8 @@ def register_shape(
         request = load_generation_input(store, frame_ref, segmentation, inpainted)
         mesh = store.get_mesh(generated.mesh)
         mesh.apply_scale(scaled.scale)
-        view = generated.view_pose.as_matrix()
-        view[:3, 3] *= scaled.scale  # the default view's distance scales with the mesh
-        registration: Registration = backend(config).register(request, mesh, Pose.from_matrix(view))
+        initial = initial_pose(generated, mesh, request.points)
+        registration: Registration = backend(config).register(request, mesh, initial)
         centre = mesh.bounds.mean(axis=0)
         mesh.apply_translation(-centre)
         recentre = np.eye(4)
@@ -356,6 +355,26 @@ def register_shape(
         )
 
     return _run_cached(store, config, (frame_ref, segmentation, inpainted, generated, scaled), RegisterResult, compute)
+
+
+def initial_pose(generated: GenerateResult, metric_mesh: Any, points: np.ndarray) -> Pose:
+    """Where registration starts: the generator's default view, placed on the observation.
+
+    A metric generator working in the observing camera's frame already placed its mesh
+    (identity view). Otherwise the default view gives the rotation only — its camera is a
+    virtual one — and the translation puts the mesh's centre behind the observed points'
+    centre by a quarter of the mesh's size along the viewing ray, since the camera sees the
+    front half of an object.
+    """
+    view = generated.view_pose.as_matrix()
+    if generated.metric or len(points) == 0:
+        return generated.view_pose
+    rotation = view[:3, :3]
+    observed_centre = np.asarray(points, dtype=np.float64).mean(axis=0)
+    ray = observed_centre / np.linalg.norm(observed_centre)
+    size = float(np.linalg.norm(metric_mesh.extents))
+    target = observed_centre + ray * size / 4
+    return Pose.from_rotation_translation(rotation, target - rotation @ metric_mesh.bounds.mean(axis=0))
 
 
 def select_scene(

@@ -87,3 +87,26 @@ def test_thread_pool_gives_the_same_scene(store):
         [h.provenance.seed for h in o.hypotheses] for o in sequential.objects
     ]
     assert _calls(parallel) == _calls(sequential)
+
+
+def test_non_metric_shapes_start_registration_on_the_observation():
+    from scenecomplete.model import ArtifactRef, CameraIntrinsics, Pose
+    from scenecomplete.pipeline.results import GenerateResult
+    from scenecomplete.pipeline.steps import initial_pose
+
+    rotation = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    view = Pose.from_rotation_translation(rotation, [0.0, 0.0, 4.5])  # a virtual camera 4.5 units away
+    camera = CameraIntrinsics(fx=100, fy=100, cx=50, cy=50, width=100, height=100)
+    ref = ArtifactRef(key="a/b.ply", sha256="0" * 64, media_type="model/ply", size=1)
+    generated = GenerateResult(digest="d", object_index=0, seed=0, mesh=ref, view_pose=view, view_intrinsics=camera, metric=False)
+    mesh = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    mesh.apply_translation([5.0, 5.0, 5.0])  # the generator's frame is arbitrary
+    points = np.array([[0.0, 0.0, 0.8], [0.02, 0.0, 0.8], [0.0, 0.02, 0.8]])
+    pose = initial_pose(generated, mesh, points)
+    np.testing.assert_allclose(pose.rotation, rotation)
+    centre = pose.apply(mesh.bounds.mean(axis=0)[None])[0]
+    assert np.linalg.norm(centre - points.mean(axis=0)) == pytest.approx(np.linalg.norm(mesh.extents) / 4, rel=1e-6)
+    assert centre[2] > 0.8  # behind the visible surface
+
+    metric = generated.model_copy(update={"metric": True, "view_pose": Pose.identity()})
+    assert initial_pose(metric, mesh, points) == Pose.identity()
