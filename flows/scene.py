@@ -10,10 +10,13 @@ from __future__ import annotations
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
+from flows.params import PipelineChoice, resolve_config
+from flows.storage import open_store
 from scenecomplete.model import SceneManifest
-from scenecomplete.pipeline.config import PipelineConfig, load_pipeline_config
+from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.graph import reconstruct_scene
 from scenecomplete.storage import ArtifactStore
+from tasks.retry import retry_options
 from tasks.scenes import ingest_task
 from tasks.stages import PrefectExecutor
 
@@ -24,12 +27,17 @@ def reconstruct_scene_flow(
     scene_id: str,
     out_url: str,
     layout: str | None = None,
-    config: PipelineConfig | None = None,
+    config: PipelineConfig | PipelineChoice | None = None,
+    storage_block: str | None = None,
 ) -> SceneManifest:
-    """Reconstruct ``scene_id`` of the dataset at ``dataset_url`` into the store at ``out_url``."""
-    config = config or load_pipeline_config()
-    store = ArtifactStore(out_url)
-    frame_ref = ingest_task(dataset_url, layout, scene_id, store)
+    """Reconstruct ``scene_id`` of the dataset at ``dataset_url`` into the store at ``out_url``.
+
+    ``storage_block`` names an ``S3Storage`` block with the store's credentials (default: the
+    environment's, for ``s3://`` stores); secrets are never parameters of a run.
+    """
+    config = resolve_config(config)
+    store = open_store(out_url, storage_block)
+    frame_ref = ingest_task.with_options(**retry_options())(dataset_url, layout, scene_id, store)
     manifest = reconstruct_scene(frame_ref, config, store, PrefectExecutor())
     create_markdown_artifact(
         key=_artifact_key(f"scene-{scene_id}"), markdown=scene_summary_markdown(manifest, store), description=f"Scene {scene_id}"

@@ -1,23 +1,54 @@
 """One Prefect task per stage, each a thin wrapper of a library step.
 
-The tasks own only orchestration: retries for transient failures, cache keys equal to the
-artifact digests (so Prefect and the artifact store agree on what "the same work" is), run names
-that carry scene, object and seed, and the ``gpu`` tag that a concurrency limit meters. Results
-are the steps' small pydantic references, persisted as JSON — never pickles of arrays.
+The tasks own only orchestration: retries for transient failures (see ``tasks.retry``), cache
+keys equal to the artifact digests (so Prefect and the artifact store agree on what "the same
+work" is), run names that carry scene, object and seed, and the ``gpu`` tag that a Prefect
+concurrency limit meters. Results are the steps' small pydantic references, persisted as JSON —
+never pickles of arrays.
+
+GPU metering. A stage whose backend says ``uses_gpu()`` runs under the tag-based concurrency
+limit ``gpu`` (``prefect concurrency-limit create gpu 1``: at most one model on the GPU at a
+time, server-wide). Two paths lead to a GPU stage and both take a slot of that same limit:
+
+* the scene flow submits each stage as its own task, tagged ``gpu`` (the task engine waits
+  for a slot before the task starts);
+* the dataset flow runs a whole scene inside one task; there, :class:`MeteredExecutor` holds a
+  slot of the limit around each GPU step only, so CPU stages of other scenes keep running.
+
+The tag is ``$SCENECOMPLETE_GPU_TAG`` when set (read when a stage is submitted, on the machine
+that runs it), so each GPU machine can have a limit of its own: ``gpu-host1``, ``gpu-host2``, ...
+No limit of that name means no metering (nothing waits).
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from typing import Any
 
 from prefect import task
 
 from scenecomplete.pipeline import steps
+from scenecomplete.pipeline.executor import InProcessExecutor
 from scenecomplete.pipeline.results import StepResult
-from tasks.retry import RETRIES, RETRY_DELAYS, RETRY_JITTER, retry_if_transient
+from scenecomplete.stages.registry import BackendConfig
+from tasks.retry import retry_options
 
 GPU_TAG = "gpu"
+GPU_TAG_VARIABLE = "SCENECOMPLETE_GPU_TAG"
+
+
+def gpu_tag(environ: Mapping[str, str] | None = None) -> str:
+    """The tag (and concurrency-limit name) GPU stages run under: ``$SCENECOMPLETE_GPU_TAG`` or ``gpu``."""
+    env = os.environ if environ is None else environ
+    return (env.get(GPU_TAG_VARIABLE) or "").strip() or GPU_TAG
+
+
+def stage_tags(config: BackendConfig, environ: Mapping[str, str] | None = None) -> list[str]:
+    """Tags of a stage task: the GPU tag when the backend runs a model on a GPU, else none."""
+    return [gpu_tag(environ)] if config.uses_gpu() else []
 
 
 def step_cache_key(context: Any, parameters: dict[str, Any]) -> str:
@@ -33,10 +64,7 @@ def _stage_task(fn, name: str):
     return task(
         fn,
         name=name,
-        retries=RETRIES,
-        retry_delay_seconds=RETRY_DELAYS,
-        retry_jitter_factor=RETRY_JITTER,
-        retry_condition_fn=retry_if_transient,
+        **retry_options({}),  # the production schedule; submit() re-reads the delay scale
         cache_key_fn=step_cache_key,
         persist_result=True,
         result_serializer="json",
@@ -65,11 +93,15 @@ TASK_OF_STEP = {
 class PrefectExecutor:
     """Runs the scene graph's steps as Prefect tasks; handles are Prefect futures."""
 
+    def __init__(self) -> None:
+        self._retry = retry_options()
+
     def submit(self, stage: str, fn, *args: Any, label: str):
-        config = args[1]
-        options: dict[str, Any] = {"task_run_name": f"{stage}-{label}"}
-        if config.uses_gpu():
-            options["tags"] = [GPU_TAG]
+        config: BackendConfig = args[1]
+        options: dict[str, Any] = {"task_run_name": f"{stage}-{label}", **self._retry}
+        tags = stage_tags(config)
+        if tags:
+            options["tags"] = tags
         return TASK_OF_STEP[fn].with_options(**options).submit(*args)
 
     def result(self, handle: Any) -> StepResult:
@@ -77,3 +109,37 @@ class PrefectExecutor:
         if handle.state.name == "Cached":  # Prefect served it: nothing was computed this run
             value = value.model_copy(update={"computed": False})
         return value
+
+
+@contextmanager
+def gpu_slot(tag: str | None = None) -> Iterator[None]:
+    """Hold one slot of the GPU tag's concurrency limit (a no-op when no such limit exists).
+
+    Inside a task run the slot is leased to that run, as the task engine does for tags, so the
+    UI shows who holds it and a crashed worker's slot is freed when its lease expires.
+    """
+    # The engine's own context manager (prefect.concurrency.sync.concurrency is the same, but
+    # warns on every call when no limit exists — a CPU-only deployment has none).
+    from prefect.concurrency._sync import concurrency
+    from prefect.context import TaskRunContext
+    from prefect.types._concurrency import ConcurrencyLeaseHolder
+
+    context = TaskRunContext.get()
+    holder = ConcurrencyLeaseHolder(type="task_run", id=context.task_run.id) if context else None
+    with concurrency(f"tag:{tag or gpu_tag()}", occupy=1, holder=holder, lease_duration=60, suppress_warnings=True):
+        yield
+
+
+class MeteredExecutor(InProcessExecutor):
+    """In-process steps (a whole scene inside one task) with GPU steps metered by the gpu limit."""
+
+    def __init__(self, slot: Callable[[], Any] = gpu_slot) -> None:
+        super().__init__()
+        self._slot = slot
+
+    def submit(self, stage: str, fn: Callable[..., Any], *args: Any, label: str) -> Any:
+        store, config, *rest = args
+        if not config.uses_gpu() or steps.is_stored(store, config, *rest):  # a stored result needs no GPU
+            return super().submit(stage, fn, *args, label=label)
+        with self._slot():
+            return super().submit(stage, fn, *args, label=label)

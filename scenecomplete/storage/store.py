@@ -27,6 +27,7 @@ from scenecomplete.errors import ArtifactNotFound, StorageError
 from scenecomplete.model import ArtifactRef, SceneManifest
 from scenecomplete.storage import codecs
 from scenecomplete.storage.keys import check_relative_key, sha256_bytes
+from scenecomplete.storage.s3 import S3Options
 from scenecomplete.validation import check_scene_id
 
 if TYPE_CHECKING:
@@ -60,7 +61,8 @@ class ArtifactStore:
 
     def __init__(self, url: str, storage_options: dict[str, Any] | None = None) -> None:
         self.url = url.rstrip("/")
-        self._storage_options = dict(storage_options or {})
+        # A dict whose repr masks secrets, keys and tokens, here and in every process it is pickled to.
+        self._storage_options = S3Options(storage_options or {})
         if fsspec.core.split_protocol(self.url)[0] in ("s3", "s3a"):
             # A cached listing would hide objects that other workers wrote after it was taken.
             self._storage_options.setdefault("use_listings_cache", False)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -9,6 +10,19 @@ import numpy as np
 import pytest
 
 from tests.pipeline.simple_backends import box_frame
+from tests.support.s3server import (
+    reset_s3fs_listings,
+    s3_bucket,
+    s3_private_server,
+    s3_server,
+)
+
+__all__ = ["s3_bucket", "s3_private_server", "s3_server"]
+
+
+# A task refused a slot of a tag's concurrency limit asks again after the limit's average slot
+# occupancy, capped by this (30 s by default); test tasks hold slots for tens of milliseconds.
+os.environ.setdefault("PREFECT_SERVER_TASKS_TAG_CONCURRENCY_SLOT_WAIT_SECONDS", "0.2")
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -36,3 +50,19 @@ def box_dataset(tmp_path) -> Path:
     for index, boxes in enumerate([((-0.1, 0.0), (0.1, 0.02)), ((0.0, 0.0),), ((-0.12, 0.03), (0.0, -0.02), (0.12, 0.0))]):
         write_upstream_scene(root, box_frame(f"scene{index}", boxes=boxes))
     return root
+
+
+@pytest.fixture
+def s3_env(monkeypatch):
+    """Point ``s3_options_from_env`` at a test server, with botocore's own retries off (so the
+    flow's retries are what covers an outage) and rclone's checksum quirk allowed (see s3server)."""
+
+    def apply(server) -> None:
+        for name, value in server.env().items():
+            monkeypatch.setenv(name, value)
+        monkeypatch.setenv("AWS_MAX_ATTEMPTS", "1")
+        monkeypatch.setenv("AWS_RETRY_MODE", "standard")
+        monkeypatch.setenv("AWS_RESPONSE_CHECKSUM_VALIDATION", "when_required")
+        reset_s3fs_listings()
+
+    return apply

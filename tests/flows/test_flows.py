@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import uuid
-
-import pytest
-
 from flows.dataset import reconstruct_dataset
 from flows.scene import reconstruct_scene_flow
 from scenecomplete.model import SceneStatus
@@ -54,9 +50,10 @@ def test_dataset_flow_reconstructs_skips_and_records_failures(box_dataset, tmp_p
     assert store.read_manifest("scene0").status is SceneStatus.COMPLETE
 
     # Fix the input and rerun: committed scenes are skipped, the failed one is finished.
+    import shutil
+
     from tests.flows.conftest import write_upstream_scene
     from tests.pipeline.simple_backends import box_frame
-    import shutil
 
     shutil.rmtree(box_dataset / "scene1")
     write_upstream_scene(box_dataset, box_frame("scene1", boxes=((0.0, 0.0),)))

@@ -1,0 +1,180 @@
+"""The benchmark as a flow: reconstruct a dataset that has ground truth, then score every scene.
+
+Reconstruction is the dataset flow's own work (scenes already committed with these backends are
+read, not recomputed); ``reconstruct=False`` scores only what is committed. Each scene is then
+scored in a task of its own with the benchmark's ``score_scene`` (MIoU, CD, EMD, MMD-EMD, GC),
+beside the baselines — PartialDecomp and HullExtrude by default, the references the method
+must beat. The dataset table carries the metrics per scene; a second artifact holds the means
+per method, and the store gets every scene's record under ``runs/``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from prefect import flow, get_run_logger
+from prefect.artifacts import create_markdown_artifact
+from prefect.states import Completed, Failed, State
+from prefect.task_runners import ThreadPoolTaskRunner
+
+from flows.dataset import (
+    DatasetSummary,
+    SceneOutcome,
+    _outcome,
+    _read_manifests,
+    bounded,
+    publish,
+    run_dataset,
+)
+from flows.params import PipelineChoice, resolve_config
+from flows.storage import open_store
+from scenecomplete.benchmark.baselines import LABELS
+from scenecomplete.benchmark.run import aggregate
+from scenecomplete.datasets import open_dataset
+from scenecomplete.evaluation import MetricsConfig
+from scenecomplete.pipeline.config import PipelineConfig
+from scenecomplete.storage import ArtifactStore
+from tasks.evaluate import score_scene_task
+from tasks.retry import retry_options
+
+SCORED = ("complete", "empty", "skipped", "committed")
+
+
+@flow(name="evaluate-dataset", flow_run_name="evaluate-{dataset_url}", task_runner=ThreadPoolTaskRunner(max_workers=4))
+def evaluate_dataset(
+    dataset_url: str,
+    out_url: str,
+    layout: str | None = None,
+    scene_ids: list[str] | None = None,
+    config: PipelineConfig | PipelineChoice | None = None,
+    reconstruct: bool = True,
+    baselines: list[str] = ["partial", "hull_extrude"],  # noqa: B006 - Prefect parameters are copied per run
+    metrics: MetricsConfig | None = None,
+    max_in_flight: int = 8,
+    storage_block: str | None = None,
+) -> State:
+    """Reconstruct (unless ``reconstruct=False``) and score the scenes of ``dataset_url``.
+
+    Args:
+        baselines: benchmark baselines scored beside the pipeline (``scenecomplete.benchmark.baselines``).
+        metrics: sample counts and switches of the metrics (default: the paper's, ~2-4 s a scene).
+
+    Returns:
+        Completed with ``{"summary": DatasetSummary, "methods": means per method, "scenes": records}``;
+        Failed (with the same data) when a scene could not be reconstructed or scored.
+    """
+    logger = get_run_logger()
+    store = open_store(out_url, storage_block)
+    config = resolve_config(config)
+    metrics = metrics or MetricsConfig()
+    if reconstruct:
+        summary = run_dataset(
+            dataset_url, store, config, layout=layout, scene_ids=scene_ids, max_in_flight=max_in_flight
+        )
+    else:
+        summary = committed_summary(dataset_url, store, layout, scene_ids)
+
+    raw: dict[str, dict[str, Any]] = {}
+    records: dict[str, dict[str, Any]] = {}
+    problems: dict[str, str] = {}
+    scorable = [o.scene_id for o in summary.outcomes if o.status in SCORED]
+    score = score_scene_task.with_options(**retry_options())
+    submit = lambda s: score.submit(dataset_url, layout, s, store, list(baselines), metrics)
+    for scene_id, future, _ in bounded(scorable, max_in_flight, submit):
+        try:
+            record = future.result()
+        except Exception as error:  # noqa: BLE001 - one scene's failure is recorded, not raised
+            problems[scene_id] = f"{type(error).__name__}: {error}"
+            logger.error("scoring %s failed: %s", scene_id, problems[scene_id])
+            continue
+        if record is None:
+            problems[scene_id] = "no ground truth"
+        else:
+            raw[scene_id], records[scene_id] = record, finite(record)
+
+    methods = ["pipeline", *baselines]
+    ordered = [raw[o.scene_id] for o in summary.outcomes if o.scene_id in raw]  # NaN-aware means
+    means = finite(aggregate(ordered, methods)) if ordered else {"methods": {}}
+    columns = {o.scene_id: _metric_columns(records.get(o.scene_id), baselines, problems.get(o.scene_id, "")) for o in summary.outcomes}
+    create_markdown_artifact(
+        key="evaluation-metrics", markdown=metrics_markdown(means, len(ordered)), description=f"{dataset_url}: means per method"
+    )
+    url = publish(
+        summary, store, "evaluation", metrics=columns,
+        document={"evaluation": means, "scenes": [records[o.scene_id] for o in summary.outcomes if o.scene_id in records], "unscored": problems},
+    )
+    data = {"summary": summary, "methods": means.get("methods", {}), "scenes": records, "unscored": problems, "report": url}
+    message = f"{len(records)} of {summary.total} scenes scored; {summary.message()}"
+    failed_scoring = {s: p for s, p in problems.items() if p != "no ground truth"}
+    if summary.failed or failed_scoring:
+        return Failed(message=message, data=data)
+    return Completed(message=message, data=data)
+
+
+def committed_summary(
+    dataset_url: str, store: ArtifactStore, layout: str | None, scene_ids: list[str] | None
+) -> DatasetSummary:
+    """The committed state of the dataset's scenes, computing nothing (``reconstruct=False``)."""
+    wanted = list(scene_ids) if scene_ids is not None else open_dataset(dataset_url, layout).scene_ids()
+    manifests = _read_manifests(store, wanted)
+    outcomes = [
+        SceneOutcome(scene_id=s, status="missing", message="not reconstructed")
+        if manifests.get(s) is None
+        else _outcome(store, manifests[s], "committed" if manifests[s].status.value != "failed" else "failed", computed=False)
+        for s in wanted
+    ]
+    return DatasetSummary(
+        dataset_url=dataset_url, out_url=store.url, total=len(outcomes), completed=0, empty=0,
+        skipped=sum(o.status == "committed" for o in outcomes), failed=sum(o.status == "failed" for o in outcomes),
+        seconds=0.0, outcomes=outcomes,
+    )
+
+
+def _metric_columns(record: dict[str, Any] | None, baselines: list[str], problem: str) -> dict[str, Any]:
+    """Per-scene table columns: the pipeline's MIoU, CD (x1e4), GC (%), and each baseline's MIoU."""
+    methods = (record or {}).get("methods", {})
+    pipeline = methods.get("pipeline", {})
+    columns = {
+        "miou": _round(pipeline.get("miou")),
+        "cd_x1e4": _round(pipeline.get("cd"), 1e4),
+        "gc_pct": _round(pipeline.get("gc")),
+    }
+    columns.update({f"miou_{b}": _round(methods.get(b, {}).get("miou")) for b in baselines})
+    columns["scored"] = "yes" if record is not None else (problem or "no")
+    return columns
+
+
+def metrics_markdown(means: dict[str, Any], scenes: int) -> str:
+    lines = [
+        f"# Means over {scenes} scored scene(s)",
+        "",
+        "| method | MIoU ↑ | CD x1e4 ↓ | EMD x1e2 ↓ | MMD-EMD x1e2 ↓ | GC % ↓ | objects |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for method, row in means.get("methods", {}).items():
+        label = LABELS.get(method.removesuffix("_seed0"), method) + (" (seed 0)" if method.endswith("_seed0") else "")
+        lines.append(
+            f"| {label} | {_fmt(row.get('miou'))} | {_fmt(row.get('cd'), 1e4)} | {_fmt(row.get('emd'), 1e2)} | "
+            f"{_fmt(row.get('mmd_emd'), 1e2)} | {_fmt(row.get('gc'))} | {row.get('objects', '')} |"
+        )
+    return "\n".join(lines)
+
+
+def finite(value: Any) -> Any:
+    """A JSON document with NaN and infinities as None (JSON has no NaN; the store refuses it)."""
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _round(value: Any, scale: float = 1.0) -> float | None:
+    return None if value is None else round(float(value) * scale, 4)
+
+
+def _fmt(value: Any, scale: float = 1.0) -> str:
+    return "–" if value is None else f"{float(value) * scale:.3f}"

@@ -1,0 +1,77 @@
+"""Scoring one committed scene against its ground truth (the benchmark, as a task).
+
+The reconstruction is read from the scene's committed manifest — never recomputed here and
+never rewritten — and scored with the benchmark's own ``score_scene`` beside the baselines, so a
+flow's numbers and ``scenecomplete benchmark``'s are the same numbers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from prefect import task
+
+from scenecomplete.benchmark.baselines import Reconstruction
+from scenecomplete.benchmark.run import score_scene
+from scenecomplete.datasets import open_dataset
+from scenecomplete.evaluation import MetricsConfig
+from scenecomplete.model import SceneManifest, SceneSample, SceneStatus
+from scenecomplete.storage import ArtifactStore
+from tasks.retry import retry_options
+
+
+class CommittedReconstruction:
+    """``score_scene``'s pipeline method, answered from a committed manifest."""
+
+    def __init__(self, store: ArtifactStore, manifest: SceneManifest) -> None:
+        self.store = store
+        self.manifest = manifest
+        self.last_timings = {t.stage: t.seconds for t in manifest.timings}
+
+    def __call__(self, sample: SceneSample) -> dict[str, Reconstruction]:
+        chosen, seed0, masks = [], [], []
+        for placed in self.manifest.objects:
+            masks.append(self.store.get_mask(placed.mask.mask))
+            chosen.append(self._placed(placed.hypotheses[0]))
+            seed0.append(self._placed(min(placed.hypotheses, key=lambda h: h.provenance.seed or 0)))
+        stack = np.stack(masks) if masks else np.zeros((0, *sample.frame.shape), dtype=bool)
+        out = {"pipeline": Reconstruction(chosen, stack, [None] * len(chosen), None)}
+        if any(len(placed.hypotheses) > 1 for placed in self.manifest.objects):
+            out["pipeline_seed0"] = Reconstruction(seed0, stack, [None] * len(seed0), None)
+        return out
+
+    def _placed(self, hypothesis):
+        mesh = self.store.get_mesh(hypothesis.mesh)
+        mesh.apply_transform(hypothesis.pose.as_matrix())
+        return mesh
+
+
+@task(name="score-scene", task_run_name="score-{scene_id}", **retry_options({}))
+def score_scene_task(
+    dataset_url: str,
+    layout: str | None,
+    scene_id: str,
+    store: ArtifactStore,
+    baselines: Sequence[str],
+    metrics: MetricsConfig,
+) -> dict[str, Any] | None:
+    """The benchmark record of one scene (JSON), or None when the dataset has no ground truth for it.
+
+    Retried on storage errors only; a scene whose ground truth is unusable fails at once.
+    """
+    sample = open_dataset(dataset_url, layout).read(scene_id)
+    if sample.ground_truth is None or not sample.ground_truth.objects:
+        return None
+    manifest = store.read_manifest(scene_id)
+    if manifest is None or manifest.status is SceneStatus.FAILED:
+        raise LookupError(f"{store.uri(store.scene_key(scene_id, 'manifest.json'))}: no committed reconstruction")
+    pipeline = CommittedReconstruction(store, manifest)
+    record = score_scene(sample, dataset_url, ["pipeline", *baselines], pipeline, metrics)
+    record.pop("_reconstructions", None)
+    compute = sum(t.seconds for t in manifest.timings)
+    for name in ("pipeline", "pipeline_seed0"):
+        if name in record["methods"]:
+            record["methods"][name]["method_seconds"] = compute  # the reconstruction's, not this read's
+    return record
