@@ -55,6 +55,7 @@ import numpy as np
 import trimesh
 
 from scenecomplete.errors import BackendUnavailable, InputError
+from scenecomplete.geometry.repair import close_holes, is_closed, manifold_union, outward
 
 _log = logging.getLogger(__name__)
 
@@ -243,47 +244,6 @@ def _clean(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return mesh
 
 
-def _outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    # A closed shell wound inside-out has negative signed volume; flip it so normals point out.
-    if mesh.is_watertight and mesh.volume < 0:
-        mesh.invert()
-    return mesh
-
-
-def _manifold_union(shells: list[trimesh.Trimesh]) -> trimesh.Trimesh:
-    import manifold3d
-
-    result = None
-    for shell in shells:
-        solid = manifold3d.Manifold(
-            manifold3d.Mesh(
-                vert_properties=np.asarray(shell.vertices, dtype=np.float32),
-                tri_verts=np.asarray(shell.faces, dtype=np.uint32),
-            )
-        )
-        if solid.status() != manifold3d.Error.NoError:
-            raise ValueError(f"manifold3d rejected a shell: {solid.status()}")
-        result = solid if result is None else result + solid
-    assert result is not None
-    out = result.to_mesh()
-    return trimesh.Trimesh(vertices=np.asarray(out.vert_properties)[:, :3], faces=np.asarray(out.tri_verts))
-
-
-def _close_holes_pymeshlab(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    import pymeshlab
-
-    meshset = pymeshlab.MeshSet()
-    meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(mesh.vertices), face_matrix=np.asarray(mesh.faces)))
-    meshset.meshing_remove_duplicate_vertices()
-    meshset.meshing_repair_non_manifold_edges()
-    meshset.meshing_repair_non_manifold_vertices()
-    meshset.meshing_close_holes(maxholesize=10000)
-    current = meshset.current_mesh()
-    closed = trimesh.Trimesh(vertices=current.vertex_matrix(), faces=current.face_matrix(), process=True)
-    trimesh.repair.fix_normals(closed)
-    return closed
-
-
 def voxel_wrap(
     mesh: trimesh.Trimesh, pitch: float = VOXEL_WRAP_PITCH_M, target_faces: int = TARGET_FACES
 ) -> trimesh.Trimesh:
@@ -321,7 +281,7 @@ def voxel_wrap(
         # Decimation can, rarely, pinch an edge; the un-decimated marching-cubes surface is closed.
         result = trimesh.Trimesh(verts, faces[:, ::-1], process=True)
         trimesh.repair.fix_normals(result)
-    return _outward(result)
+    return outward(result)
 
 
 def repair_watertight(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, RepairReport]:
@@ -345,18 +305,18 @@ def repair_watertight(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, RepairRep
         return result, RepairReport(method, input_faces, len(result.faces), dropped, shells, float(result.volume))
 
     if kept and all(c.is_watertight and c.is_winding_consistent for c in kept):
-        kept = [_outward(c) for c in kept]
+        kept = [outward(c) for c in kept]
         if len(kept) == 1:
             return report("as_is" if dropped == 0 else "drop_slivers", kept[0])
         try:
-            return report("union", _outward(_manifold_union(kept)))
+            return report("union", outward(manifold_union(kept)))
         except ValueError:
             pass  # a shell manifold3d will not take: fall through to the generic repairs
     candidate = trimesh.util.concatenate(kept) if kept else cleaned
     try:
-        closed = _close_holes_pymeshlab(candidate)
-        if closed.is_watertight and closed.is_winding_consistent and closed.volume > 0:
-            return report("close_holes", _outward(closed))
+        closed = close_holes(candidate, max_hole_edges=10_000)
+        if is_closed(closed):
+            return report("close_holes", outward(closed))
     except Exception as error:  # noqa: BLE001 - PyMeshLab raises its own types; the wrap below always works
         _log.debug("PyMeshLab hole closing failed (%s); falling back to the voxel wrap", error)
     return report("voxel_wrap", voxel_wrap(candidate))

@@ -65,12 +65,18 @@ from pydantic import Field
 from scenecomplete.backends.foundation._common import (
     TorchBackendConfig,
     Weights,
+    find_local_dir,
     load_once,
     release,
     require,
 )
-from scenecomplete.backends.foundation._common import find_local_dir
 from scenecomplete.errors import BackendUnavailable, SceneCompleteError
+from scenecomplete.geometry.repair import (
+    close_holes,
+    is_closed,
+    manifold_union,
+    outward,
+)
 from scenecomplete.model import CameraIntrinsics, Pose
 from scenecomplete.stages.contracts import AmodalView, GeneratedShape, GenerationInput
 from scenecomplete.stages.shared import bounding_box
@@ -198,49 +204,6 @@ def _carry_colours(target: trimesh.Trimesh, source: trimesh.Trimesh, colours: np
     return target
 
 
-def _outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    if mesh.is_watertight and mesh.volume < 0:
-        mesh.invert()
-    return mesh
-
-
-def _closed(mesh: trimesh.Trimesh) -> bool:
-    return bool(len(mesh.faces)) and mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
-
-
-def _union(shells: list[trimesh.Trimesh]) -> trimesh.Trimesh:
-    import manifold3d
-
-    solid = None
-    for shell in shells:
-        part = manifold3d.Manifold(
-            manifold3d.Mesh(
-                vert_properties=np.asarray(shell.vertices, dtype=np.float32),
-                tri_verts=np.asarray(shell.faces, dtype=np.uint32),
-            )
-        )
-        if part.status() != manifold3d.Error.NoError:
-            raise ValueError(f"manifold3d rejected a shell: {part.status()}")
-        solid = part if solid is None else solid + part
-    out = solid.to_mesh()
-    return trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts), process=True)
-
-
-def _close_holes(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    import pymeshlab
-
-    meshset = pymeshlab.MeshSet()
-    meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(mesh.vertices), face_matrix=np.asarray(mesh.faces)))
-    meshset.meshing_remove_duplicate_vertices()
-    meshset.meshing_repair_non_manifold_edges()
-    meshset.meshing_repair_non_manifold_vertices()
-    meshset.meshing_close_holes(maxholesize=100000)
-    current = meshset.current_mesh()
-    closed = trimesh.Trimesh(current.vertex_matrix(), current.face_matrix(), process=True)
-    trimesh.repair.fix_normals(closed)
-    return closed
-
-
 def _voxel_wrap(mesh: trimesh.Trimesh, resolution: int) -> trimesh.Trimesh:
     """Closed surface of ``mesh``'s filled occupancy on a grid of ``resolution`` cells along its
     longest side (open sheets become one cell thick)."""
@@ -259,7 +222,7 @@ def _voxel_wrap(mesh: trimesh.Trimesh, resolution: int) -> trimesh.Trimesh:
     vertices = (vertices - 2.0) @ grid.transform[:3, :3].T + grid.transform[:3, 3]
     wrapped = trimesh.Trimesh(vertices, faces[:, ::-1], process=True)
     trimesh.repair.fix_normals(wrapped)
-    return _outward(wrapped)
+    return outward(wrapped)
 
 
 def _decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
@@ -272,7 +235,7 @@ def _decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
     )
     current = meshset.current_mesh()
     reduced = trimesh.Trimesh(current.vertex_matrix(), current.face_matrix(), process=True)
-    return _outward(reduced) if _closed(_outward(reduced)) else mesh
+    return outward(reduced) if is_closed(outward(reduced)) else mesh
 
 
 def make_watertight(
@@ -314,19 +277,19 @@ def make_watertight(
             raise GenerationError(f"{method} left the mesh open")
         return _carry_colours(result, source, colours), method
 
-    if all(_closed(_outward(c)) for c in kept):
+    if all(is_closed(outward(c)) for c in kept):
         if len(kept) == 1:
             return done(kept[0], "as_is")
         try:
-            union = _outward(_union(kept))
-            if _closed(union):
+            union = outward(manifold_union(kept))
+            if is_closed(union):
                 return done(union, "union")
         except ValueError as error:
             log.debug("manifold3d union failed (%s); trying the generic repairs", error)
     candidate = trimesh.util.concatenate(kept) if len(kept) > 1 else kept[0]
     try:
-        closed = _outward(_close_holes(candidate))
-        if _closed(closed) and len(closed.split(only_watertight=False)) == 1:
+        closed = outward(close_holes(candidate))
+        if is_closed(closed) and len(closed.split(only_watertight=False)) == 1:
             return done(closed, "close_holes")
     except Exception as error:  # noqa: BLE001 - PyMeshLab raises its own types; the wrap always works
         log.debug("PyMeshLab repair failed (%s); voxel-wrapping", error)
