@@ -42,9 +42,20 @@ _built: dict[tuple[type, str], Any] = {}
 _build_lock = threading.Lock()
 
 
+def _secrets_digest(config: BackendConfig) -> str:
+    """A digest of the config's secret fields, which ``model_dump_json`` leaves out: two configs
+    that differ only in an API key must not share one client."""
+    import hashlib
+
+    from pydantic import SecretStr
+
+    secrets = [str(v.get_secret_value()) for v in vars(config).values() if isinstance(v, SecretStr)]
+    return hashlib.sha256("\0".join(secrets).encode()).hexdigest() if secrets else ""
+
+
 def backend(config: BackendConfig) -> Any:
     """The backend object for a config, built once per process and reused (models load once)."""
-    key = (type(config), config.model_dump_json())
+    key = (type(config), config.model_dump_json(), _secrets_digest(config))
     with _build_lock:
         if key not in _built:
             _built[key] = config.build()

@@ -214,3 +214,13 @@ def test_parser_caps_the_list_and_drops_prose():
     found = parse_object_list(answer, max_items=5)
     assert found == [f"object number {i}" for i in range(5)]
     assert parse_object_list('["a very long sentence that is clearly not an object name"]') == []
+
+
+def test_configs_differing_only_in_the_key_get_their_own_backend():
+    from scenecomplete.backends.foundation.vlm import VlmEnumerateConfig
+    from scenecomplete.pipeline.steps import backend
+
+    first = backend(VlmEnumerateConfig(api_key="key-one", base_url="http://127.0.0.1:9"))
+    second = backend(VlmEnumerateConfig(api_key="key-two", base_url="http://127.0.0.1:9"))
+    again = backend(VlmEnumerateConfig(api_key="key-one", base_url="http://127.0.0.1:9"))
+    assert first is not second and first is again
