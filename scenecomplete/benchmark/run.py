@@ -213,7 +213,7 @@ def aggregate(per_scene: list[dict[str, Any]], methods: Sequence[str]) -> dict[s
     for method in names:
         rows = [record["methods"][method] for record in per_scene if method in record["methods"]]
         table[method] = {
-            key: float(np.nanmean([row[key] for row in rows])) if rows else float("nan")
+            key: _finite_mean([row[key] for row in rows])
             for key in ("miou", "cd", "emd", "mmd_emd", "gc", "method_seconds", "metric_seconds")
         }
         table[method]["objects"] = int(sum(row["objects_reconstructed"] for row in rows))
@@ -236,6 +236,12 @@ def aggregate(per_scene: list[dict[str, Any]], methods: Sequence[str]) -> dict[s
         "category_iou": {m: {c: float(np.mean(v)) for c, v in cats.items()} for m, cats in categories.items()},
         "category_counts": {m: {c: len(v) for c, v in cats.items()} for m, cats in categories.items()},
     }
+
+
+def _finite_mean(values: list[float]) -> float:
+    """Mean over the scenes where a metric is defined (GC is undefined where no grasp was found)."""
+    finite = [float(v) for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(finite)) if finite else float("nan")
 
 
 def _jsonable(value: Any) -> Any:
