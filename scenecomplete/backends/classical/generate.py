@@ -17,9 +17,13 @@ superquadric orientation), mirror symmetry, revolution and the visual hull.
 
 from __future__ import annotations
 
+import hashlib
+import threading
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import ClassVar
 
+import cv2
 import numpy as np
 from pydantic import Field, field_validator
 
@@ -29,6 +33,7 @@ from scenecomplete.backends.classical.shapes.revolution import revolution_occupa
 from scenecomplete.backends.classical.shapes.shell import is_thin_walled, shell_occupancy
 from scenecomplete.backends.classical.shapes.superquadric import superquadric_occupancy
 from scenecomplete.backends.classical.shapes.symmetry import symmetry_occupancy
+from scenecomplete.backends.classical.shapes.thickness import ray_reach
 from scenecomplete.backends.classical.shapes.visualhull import visual_hull_occupancy
 from scenecomplete.backends.classical.shapes.volume import (
     Observation,
@@ -101,6 +106,29 @@ class ClassicalGenerateConfig(BackendConfig):
     max_voxel: float = Field(default=0.008, gt=0, description="Largest voxel edge, metres.")
     back_extent: float = Field(default=0.8, gt=0, description="How deep the hidden back may be, in object sizes.")
     max_faces: int = Field(default=5000, ge=100, description="Meshes with more faces are decimated (kept closed).")
+    table_margin: float | None = Field(
+        default=None,
+        ge=0,
+        description="Metres above the table from which a ray that saw the table is empty (None: the table is "
+        "carved like any surface, with free_margin).",
+    )
+    neighbour_skin: float = Field(
+        default=0.01,
+        ge=0,
+        description="Metres behind another object's seen surface that are its body, not this object's (0: off).",
+    )
+    grow: int = Field(default=0, ge=0, le=3, description="Voxels the hidden side of every proposal is grown by.")
+    grow_back: int = Field(
+        default=0, ge=0, le=6, description="Voxels every proposal is extended by along the camera's viewing ray."
+    )
+    inflate: float = Field(default=0.0, ge=0, le=0.01, description="Metres every mesh is offset outwards by.")
+    snap: bool = Field(default=True, description="Move the seen surface of each mesh onto the observed points.")
+    reach_factor: float | None = Field(
+        default=1.5,
+        gt=0,
+        description="An object reaches behind its seen surface at most this many local image thicknesses "
+        "(None: no limit).",
+    )
 
     @field_validator("families")
     @classmethod
@@ -114,11 +142,22 @@ class ClassicalGenerateConfig(BackendConfig):
         return ClassicalGenerator(self)
 
 
+_OBSERVATIONS_KEPT = 8
+"""Objects whose observation is kept for their other seeds (only the amodal cone differs)."""
+
+
 class ClassicalGenerator:
-    """The :class:`~scenecomplete.stages.contracts.Generator` of the classical profile."""
+    """The :class:`~scenecomplete.stages.contracts.Generator` of the classical profile.
+
+    The seeds of one object share everything but the amodal silhouette, so the object's
+    observation (free space, grid, floor) and the fits that depend only on it are computed
+    once and kept for the object's other seeds (a small cache keyed by the inputs' content).
+    """
 
     def __init__(self, config: ClassicalGenerateConfig) -> None:
         self.config = config
+        self._observations: OrderedDict[str, Observation] = OrderedDict()
+        self._lock = threading.Lock()
 
     def family_for_seed(self, seed: int) -> tuple[str, int]:
         """The family name and round a seed selects."""
@@ -127,9 +166,31 @@ class ClassicalGenerator:
 
     def observe(self, request: GenerationInput) -> Observation:
         """The object's voxel observation (grid, cleaned points, free space, amodal cone)."""
+        key = _observation_key(request)
+        with self._lock:
+            known = self._observations.get(key)
+            if known is not None:
+                self._observations.move_to_end(key)
+        if known is not None:
+            return known.with_amodal(request.amodal.mask)
+        observation = self._observe(request)
+        with self._lock:
+            self._observations[key] = observation
+            while len(self._observations) > _OBSERVATIONS_KEPT:
+                self._observations.popitem(last=False)
+        return observation
+
+    def _observe(self, request: GenerationInput) -> Observation:
         frame = request.context.frame
         masks = np.asarray(request.context.masks, dtype=bool)
-        free_space = free_space_from_depth(frame.depth, frame.intrinsics, masks, margin=self.config.free_margin)
+        free_space = free_space_from_depth(
+            frame.depth,
+            frame.intrinsics,
+            masks,
+            margin=self.config.free_margin,
+            table_plane=request.context.table_plane if self.config.table_margin is not None else None,
+            table_margin=self.config.table_margin or 0.0,
+        )
         others = np.delete(masks, request.object_index, axis=0).any(axis=0) if len(masks) > 1 else None
         other_points = backproject(frame.depth, frame.intrinsics, others) if others is not None else None
         if other_points is not None and len(other_points) > _MAX_OTHER_POINTS:
@@ -144,20 +205,51 @@ class ClassicalGenerator:
             voxel_range=(self.config.min_voxel, self.config.max_voxel),
             back_extent=self.config.back_extent,
             other_points=other_points,
+            ray_reach=None
+            if self.config.reach_factor is None
+            else ray_reach(frame.depth, frame.intrinsics, masks, request.object_index, factor=self.config.reach_factor),
+            neighbour_skin=self._neighbour_skin(frame.depth, others),
         )
+
+    def _neighbour_skin(self, depth: np.ndarray, others: np.ndarray | None) -> np.ndarray | None:
+        if others is None or self.config.neighbour_skin <= 0:
+            return None
+        # Two pixels in from the neighbours' mask edges: a mask edge can hold this object's rim.
+        inner = cv2.erode(others.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        valid = np.isfinite(depth) & (depth > 0)
+        return np.where(inner & valid, self.config.neighbour_skin, 0.0).astype(np.float32)
 
     def occupancy(self, observation: Observation, seed: int) -> np.ndarray:
         """``(nx, ny, nz)`` bool finished occupancy of the seed's hypothesis."""
         family, round_ = self.family_for_seed(seed)
-        return finish_occupancy(FAMILIES[family](observation, round_), observation)
+        return finish_occupancy(
+            FAMILIES[family](observation, round_), observation, grow=self.config.grow, grow_back=self.config.grow_back
+        )
 
     def generate(self, request: GenerationInput, seed: int) -> GeneratedShape:
         """A closed metric mesh of the whole object in the camera frame."""
         observation = self.observe(request)
-        mesh = occupancy_to_mesh(self.occupancy(observation, seed), observation, max_faces=self.config.max_faces)
+        mesh = occupancy_to_mesh(
+            self.occupancy(observation, seed), observation, max_faces=self.config.max_faces, snap=self.config.snap,
+            inflate=self.config.inflate
+        )
         return GeneratedShape(
             mesh=mesh,
             view_pose=Pose.identity(),
             view_intrinsics=request.context.frame.intrinsics,
             metric=True,
         )
+
+
+def _observation_key(request: GenerationInput) -> str:
+    """Content digest of everything an observation depends on except the amodal mask."""
+    digest = hashlib.blake2b(digest_size=16)
+    frame = request.context.frame
+    for array in (frame.depth, request.context.masks, request.points):
+        array = np.ascontiguousarray(array)
+        digest.update(str((array.dtype, array.shape)).encode())
+        digest.update(array.data)
+    plane = request.context.table_plane
+    digest.update(b"none" if plane is None else np.asarray(plane, dtype=np.float64).tobytes())
+    digest.update(f"{request.object_index}|{frame.intrinsics.model_dump_json()}".encode())
+    return digest.hexdigest()

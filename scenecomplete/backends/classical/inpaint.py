@@ -54,6 +54,13 @@ class ClassicalInpaintConfig(BackendConfig):
         return ClassicalInpainter(self)
 
 
+def _dilate(mask: np.ndarray, radius: int, iterations: int = 1) -> np.ndarray:
+    """Square dilation by ``radius`` pixels, ``iterations`` times (OpenCV: many times faster than
+    ``scipy.ndimage`` on masks of this size)."""
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    return cv2.dilate(mask.astype(np.uint8), kernel, iterations=iterations).astype(bool)
+
+
 def occluder_masks(
     depth: np.ndarray, masks: np.ndarray, object_index: int, *, front_tolerance: float = 0.01, contact_px: int = 4
 ) -> np.ndarray:
@@ -64,22 +71,30 @@ def occluder_masks(
     object's. Depth 0 or NaN counts as unknown.
     """
     own = masks[object_index].astype(bool)
-    valid = np.isfinite(depth) & (depth > 0)
-    structure = np.ones((2 * contact_px + 1, 2 * contact_px + 1), bool)
-    near_own = ndimage.binary_dilation(own, structure)
     result = np.zeros_like(own)
+    ys, xs = np.nonzero(own)
+    if len(ys) == 0:
+        return result
+    # Contacts lie within contact_px of the object: the rest of the image is never looked at.
+    reach = 2 * contact_px + 1
+    y0, y1 = max(0, ys.min() - reach), min(own.shape[0], ys.max() + reach + 1)
+    x0, x1 = max(0, xs.min() - reach), min(own.shape[1], xs.max() + reach + 1)
+    crop_depth = depth[y0:y1, x0:x1]
+    valid = np.isfinite(crop_depth) & (crop_depth > 0)
+    own_crop = own[y0:y1, x0:x1]
+    near_own = _dilate(own_crop, contact_px)
     for j, other in enumerate(masks):
         if j == object_index:
             continue
-        other = other.astype(bool)
-        their_band = other & near_own & valid
+        other_crop = other[y0:y1, x0:x1].astype(bool)
+        their_band = other_crop & near_own & valid
         if not their_band.any():
             continue
-        our_band = own & ndimage.binary_dilation(other, structure) & valid
+        our_band = own_crop & _dilate(other_crop, contact_px) & valid
         if not our_band.any():
             continue
-        if np.median(depth[their_band]) < np.median(depth[our_band]) - front_tolerance:
-            result |= other
+        if np.median(crop_depth[their_band]) < np.median(crop_depth[our_band]) - front_tolerance:
+            result |= other.astype(bool)
     return result
 
 
@@ -106,7 +121,7 @@ def _reflect(mask: np.ndarray, towards: np.ndarray) -> np.ndarray:
     r = np.round(reflected).astype(int)
     inside = (r[:, 0] >= 0) & (r[:, 0] < mask.shape[1]) & (r[:, 1] >= 0) & (r[:, 1] < mask.shape[0])
     out[r[inside, 1], r[inside, 0]] = True
-    return ndimage.binary_closing(out, np.ones((3, 3), bool))
+    return cv2.morphologyEx(out.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)).astype(bool)
 
 
 def complete_mask(own: np.ndarray, hidden: np.ndarray, seed: int, *, max_growth: float = 0.5) -> np.ndarray:
@@ -133,13 +148,24 @@ def complete_mask(own: np.ndarray, hidden: np.ndarray, seed: int, *, max_growth:
         size = max(np.ptp(xs), np.ptp(ys)) + 1
         steps = max(1, round(float(rng.uniform(0.1, max_growth)) * size))
         # Geodesic growth: only through hidden pixels, so it follows the occluder's shape.
-        grown = ndimage.binary_dilation(own, np.ones((3, 3), bool), iterations=steps, mask=allowed)
+        grown = own.copy()
+        for _ in range(steps):
+            step = _dilate(grown, 1) & allowed
+            if np.array_equal(step, grown):
+                break
+            grown = step
         grown = _convex_hull_mask(grown)
     completed = own | (grown & hidden)
     # Only the part connected to the object counts; a hull corner can poke into a far occluder.
     labels, _ = ndimage.label(completed)
     keep = np.unique(labels[own])
     return np.isin(labels, keep[keep > 0])
+
+
+def _dilate_cross(mask: np.ndarray, iterations: int) -> np.ndarray:
+    """Dilation by the 4-connected cross ``iterations`` times (a diamond of that radius)."""
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    return cv2.dilate(mask.astype(np.uint8), cross, iterations=iterations).astype(bool)
 
 
 class ClassicalInpainter:
@@ -164,7 +190,7 @@ class ClassicalInpainter:
         no_depth = ~(np.isfinite(frame.depth) & (frame.depth > 0))[y0:y1, x0:x1]
         unclaimed = ~np.any(masks, axis=0)[y0:y1, x0:x1]
         # Missing depth next to the object may be the object itself (its edge dropouts).
-        dropouts = no_depth & unclaimed & ndimage.binary_dilation(given.object_mask, iterations=self.config.contact_px)
+        dropouts = no_depth & unclaimed & _dilate_cross(given.object_mask, self.config.contact_px)
         hidden = (given.inpaint_mask & in_front) | dropouts
         crop_mask = complete_mask(given.object_mask, hidden, seed, max_growth=self.config.max_growth)
 

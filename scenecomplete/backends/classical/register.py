@@ -94,6 +94,17 @@ class ClassicalRegisterConfig(BackendConfig):
         ge=0.0,
         description="A surface point this far in front of the measured depth is in seen-empty space, metres.",
     )
+    # A pose the generator placed.
+    trusted_merit: float = Field(
+        default=0.6,
+        ge=0.0,
+        le=1.0,
+        description="An initial pose with at least this merit was placed by the generator (a metric shape built "
+        "where it was seen): it is only refined, no other orientation is searched.",
+    )
+    refine_trusted: bool = Field(
+        default=True, description="Refine a trusted initial pose by the fine ICP stages (False: keep it as given)."
+    )
     # Starts.
     table_turns: int = Field(
         default=4, ge=1, description="Starts spread evenly in angle about the table normal (1: only the initial pose)."
@@ -221,11 +232,24 @@ def register_mesh(
     judge = _Judge(observed, raycaster, intrinsics, config, seen_depth)
 
     kept_as_is = judge.score(initial, "initial (unrefined)")
+    coarse, fine = config.icp_distances[:1], config.icp_distances[1:]
+    if kept_as_is.merit >= config.trusted_merit:
+        # A pose the generator placed: the wide search is for shapes in an arbitrary frame, and
+        # here it could only trade the generator's carved fit for a spurious one.
+        best = kept_as_is
+        near = tuple(d for d in fine if d <= config.visible_side_below)
+        if config.refine_trusted and near:
+            moved = _refine(observed, raycaster, None, initial, intrinsics, near, config, centre=False)
+            best = _choose([judge.score(moved, "initial (refined)"), kept_as_is], initial, config)
+            if best.fitness < kept_as_is.fitness:
+                best = kept_as_is
+        return Registration(
+            pose=Pose.from_matrix(_orthonormalise(best.camera_from_mesh)), fitness=best.fitness, rmse=best.rmse
+        )
     samples, sample_normals = _surface_samples(mesh, config.voxel_size)
     whole_surface = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(samples))
     whole_surface.normals = o3d.utility.Vector3dVector(sample_normals)
     whole_surface = whole_surface.voxel_down_sample(config.voxel_size)
-    coarse, fine = config.icp_distances[:1], config.icp_distances[1:]
     # The coarse stage only has to find the basin: a sparser cloud does that as well, faster.
     sparse = observed[:: max(1, int(np.ceil(len(observed) / config.coarse_points)))]
 
@@ -405,7 +429,7 @@ def _visible_side(
 def _refine(
     observed: np.ndarray,
     raycaster: MeshRaycaster,
-    whole_surface: o3d.geometry.PointCloud,
+    whole_surface: o3d.geometry.PointCloud | None,
     camera_from_mesh: np.ndarray,
     intrinsics: CameraIntrinsics,
     distances: tuple[float, ...],

@@ -133,6 +133,11 @@ class ClassicalSelectConfig(BackendConfig):
         ge=0.0,
         description="Reward per unit of the registration fitness (0: the depth terms already measure it).",
     )
+    hypothesis_prior: tuple[float, ...] = Field(
+        default=(0.0,),
+        description="Reward added to hypothesis k (the generator's seed k), k < len: the generators' own ranking "
+        "(seed 0 is their best guess), calibrated on a development set; later seeds get 0.",
+    )
     # Search.
     exhaustive_limit: int = Field(
         default=4096, ge=1, description="Try every combination when there are at most this many; otherwise ICM."
@@ -334,7 +339,8 @@ def _prepare(candidate: Candidate, evidence: _Evidence, config: ClassicalSelectC
         bottom, table_gap = surface, float("inf")
     hypothesis = _Hypothesis(candidate, raycaster, inside, cell_volume, bounds, bottom, table_gap)
     hypothesis.terms = _unary_terms(hypothesis, evidence, config)
-    hypothesis.unary = _weighted_unary(hypothesis.terms, candidate.registration.fitness, config)
+    hypothesis.terms["prior"] = _prior(candidate.hypothesis_index, config)
+    hypothesis.unary = _weighted_unary(hypothesis.terms, candidate.registration.fitness, config) + hypothesis.terms["prior"]
     hypothesis.terms["registration_fitness"] = float(candidate.registration.fitness)
     hypothesis.terms["volume"] = hypothesis.volume
     return hypothesis
@@ -394,6 +400,11 @@ def _unary_terms(hypothesis: _Hypothesis, evidence: _Evidence, config: Classical
         "silhouette_iou": silhouette_iou,
         "below_table": below_table,
     }
+
+
+def _prior(hypothesis_index: int, config: ClassicalSelectConfig) -> float:
+    prior = config.hypothesis_prior
+    return float(prior[hypothesis_index]) if 0 <= hypothesis_index < len(prior) else 0.0
 
 
 def _weighted_unary(terms: dict[str, float], fitness: float, config: ClassicalSelectConfig) -> float:

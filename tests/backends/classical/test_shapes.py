@@ -172,3 +172,36 @@ def test_auto_family_matches_truth_better_than_the_hull_on_a_box(box_observation
     scene = render([BOX], np.random.default_rng(5), eye=EYE_45, target=TARGET)
     mesh = ClassicalGenerateConfig().build().generate(request_for(scene), seed=0).mesh
     assert volume_iou(mesh, truth_in_camera(BOX)) > 0.75
+
+
+def test_local_thickness_tells_a_thin_bar_from_a_thick_disc():
+    from scenecomplete.backends.classical.shapes.thickness import local_thickness
+
+    region = np.zeros((120, 200), bool)
+    region[55:61, 10:90] = True  # a bar 6 px wide
+    yy, xx = np.mgrid[0:120, 0:200]
+    region |= (yy - 60) ** 2 + (xx - 150) ** 2 <= 30**2  # a disc of radius 30 px
+    thickness = local_thickness(region)
+    assert thickness[~region].max() == 0
+    assert 1.0 <= np.median(thickness[55:61, 20:80]) <= 3.5
+    # The disc's rim is covered by the disc itself: thick everywhere, not only at its centre.
+    assert thickness[60, 122] >= 30 / 1.35**2
+    assert np.isinf(local_thickness(np.ones((300, 300), bool), largest=20.0)[150, 150])
+
+
+def test_ray_reach_limits_thin_parts_only_inside_the_object():
+    from scenecomplete.backends.classical.shapes.thickness import ray_reach
+
+    intrinsics = CameraIntrinsics(fx=600.0, fy=600.0, cx=100.0, cy=60.0, width=200, height=120)
+    depth = np.full((120, 200), 0.8, np.float32)
+    masks = np.zeros((2, 120, 200), bool)
+    masks[0, 55:61, 10:90] = True  # a thin stick
+    yy, xx = np.mgrid[0:120, 0:200]
+    masks[1] = (yy - 60) ** 2 + (xx - 150) ** 2 <= 30**2
+    depth[masks[0]] = 0.6
+    reach = ray_reach(depth, intrinsics, masks, 0, factor=1.5)
+    assert np.isinf(reach[~masks[0]]).all()
+    stick = reach[56:60, 20:80]
+    # About 1.5 widths: 6 px at 0.6 m / 600 px is 6 mm.
+    assert 0.002 <= np.median(stick) <= 0.015
+    assert np.median(ray_reach(depth, intrinsics, masks, 1, factor=1.5)[masks[1]]) > 5 * np.median(stick)

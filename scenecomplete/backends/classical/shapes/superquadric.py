@@ -167,6 +167,8 @@ def fit_superquadric(
         [centre_xy[0] - size, centre_xy[1] - size, yaw0 - np.pi, 0.003, 0.003, _EPS_RANGE[0], _EPS_RANGE[0]]
     )
     upper = np.array([centre_xy[0] + size, centre_xy[1] + size, yaw0 + np.pi, size, size, _EPS_RANGE[1], _EPS_RANGE[1]])
+    # A tiny object's observed half-extents can be below the smallest semi-axis allowed.
+    start = np.clip(start, lower + 1e-9, upper - 1e-9)
     residuals = _residual_function(observation, points, free_weight, unpack)
     fit = least_squares(
         residuals, start, bounds=(lower, upper), loss="huber", f_scale=voxel, max_nfev=40, x_scale="jac"
@@ -203,12 +205,18 @@ def fit_tilted(
 
 
 def fit_best_superquadrics(observation: Observation) -> list[Superquadric]:
-    """Every mode's fit, best first; the tilted one leads only if clearly better."""
+    """Every mode's fit, best first; the tilted one leads only if clearly better.
+
+    Kept in the observation's memo: the seeds of one object share it.
+    """
+    cached = observation.memo.get("superquadrics")
+    if cached is not None:
+        return list(cached)
     supported = sorted((fit_superquadric(observation, mode) for mode in MODES), key=lambda s: s.cost)
     tilted = fit_tilted(observation, supported[0])
-    if tilted.cost < _TILT_GAIN * supported[0].cost:
-        return [tilted, *supported]
-    return [*supported, tilted]
+    fits = [tilted, *supported] if tilted.cost < _TILT_GAIN * supported[0].cost else [*supported, tilted]
+    observation.memo["superquadrics"] = tuple(fits)
+    return fits
 
 
 def superquadric_occupancy(observation: Observation, *, rank: int = 0) -> np.ndarray:

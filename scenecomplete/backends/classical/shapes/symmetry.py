@@ -89,7 +89,9 @@ def symmetric_points(observation: Observation, *, rank: int = 0, second_plane: b
     With ``second_plane``, the completed cloud is mirrored again about the best plane whose
     normal is within 30 degrees of perpendicular to the first, if that adds no violation.
     """
-    planes = score_planes(observation)
+    planes = observation.memo.get("mirror_planes")
+    if planes is None:
+        planes = observation.memo.setdefault("mirror_planes", score_planes(observation))
     first = planes[min(rank, len(planes) - 1)]
     completed = np.concatenate([observation.points, mirror(observation.points, first.normal, first.offset)])
     if second_plane:

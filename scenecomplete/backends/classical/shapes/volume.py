@@ -10,7 +10,8 @@ surface always inside, one solid piece) and :func:`occupancy_to_mesh` closes it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
@@ -20,6 +21,7 @@ from skimage.measure import marching_cubes
 
 from scenecomplete.backends.classical.shapes.freespace import FreeSpace
 from scenecomplete.backends.classical.shapes.support import SupportFrame, support_frame
+from scenecomplete.backends.classical.shapes.thickness import beyond_reach
 from scenecomplete.model import CameraIntrinsics
 
 
@@ -74,6 +76,13 @@ class Observation:
             0 (the table) except under the object where another object's surface lies below
             it (the object is stacked on, or leans on, that one), and everywhere the support
             height when the whole object rests on others (see ``_support_height``).
+        voxel_pixels: ``(nx * ny * nz,)`` int, the flat image pixel (``v * W + u``) each voxel
+            centre projects to, -1 outside the image; lets :meth:`with_amodal` re-project
+            another amodal mask without recomputing anything else.
+        beyond: ``(nx, ny, nz)`` bool or None, voxels farther behind the seen surface than the
+            local thickness prior allows (:mod:`.thickness`); the finished shape leaves them out.
+        memo: results that depend only on the above (a family's fits), shared by every
+            observation derived from this one by :meth:`with_amodal` (the seeds of one object).
     """
 
     frame: SupportFrame
@@ -84,6 +93,19 @@ class Observation:
     in_amodal: np.ndarray
     observed: np.ndarray
     floor: np.ndarray
+    voxel_pixels: np.ndarray | None = None
+    beyond: np.ndarray | None = None
+    memo: dict = field(default_factory=dict, repr=False)
+
+    def with_amodal(self, amodal_mask: np.ndarray) -> Observation:
+        """The same observation with another ``(H, W)`` amodal mask (the memo is shared)."""
+        if self.voxel_pixels is None:
+            raise ValueError("this observation cannot re-project an amodal mask (no voxel_pixels)")
+        flat = np.asarray(amodal_mask, dtype=bool).ravel()
+        inside = self.voxel_pixels >= 0
+        hit = np.zeros(len(self.voxel_pixels), bool)
+        hit[inside] = flat[self.voxel_pixels[inside]]
+        return dataclasses.replace(self, in_amodal=hit.reshape(self.grid.shape))
 
     @property
     def bottom(self) -> float:
@@ -136,6 +158,8 @@ def observe(
     voxel_range: tuple[float, float] = (0.0025, 0.008),
     back_extent: float = 0.8,
     other_points: np.ndarray | None = None,
+    ray_reach: np.ndarray | None = None,
+    neighbour_skin: np.ndarray | None = None,
 ) -> Observation:
     """Build an object's :class:`Observation`.
 
@@ -151,6 +175,11 @@ def observe(
             can be no deeper than this.
         other_points: ``(M, 3)`` camera-frame points of the other objects, for the floor
             (what this object is stacked on); None: the table is the floor everywhere.
+        ray_reach: ``(H, W)`` metres the object may reach behind the seen surface
+            (:func:`~.thickness.ray_reach`); None: no thickness prior.
+        neighbour_skin: ``(H, W)`` metres behind the seen surface that belong to another
+            object (its body right behind its seen surface), 0 where none: no shape may
+            occupy them. None: nothing is excluded.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     points = points[np.all(np.isfinite(points), axis=1)]
@@ -171,13 +200,31 @@ def observe(
     grid = VoxelGrid(origin=lower, voxel=voxel, shape=shape)  # type: ignore[arg-type]
 
     centers_cam = frame.to_camera(grid.centers().reshape(-1, 3))
+    voxel_pixels, voxel_depth = free_space.pixels(centers_cam)
     free = free_space.is_free(centers_cam).reshape(shape)
+    del centers_cam
     # Distance into the seen-empty region, so a fit feels how far it bulges into it.
-    free_depth = ndimage.distance_transform_edt(free) * voxel
-    in_amodal = _project_into(amodal_mask, centers_cam, free_space.intrinsics).reshape(shape)
+    free_depth = (ndimage.distance_transform_edt(free) * voxel).astype(np.float32)
+    flat_amodal = np.asarray(amodal_mask, dtype=bool).ravel()
+    in_amodal = np.zeros(len(voxel_pixels), bool)
+    in_amodal[voxel_pixels >= 0] = flat_amodal[voxel_pixels[voxel_pixels >= 0]]
+    in_amodal = in_amodal.reshape(shape)
     observed = np.zeros(shape, bool)
     idx, inside = grid.index(local)
     observed[tuple(idx[inside].T)] = True
+    beyond = None
+    if ray_reach is not None:
+        beyond = beyond_reach(voxel_pixels, voxel_depth, free_space.seen_depth, ray_reach, observed)
+    if neighbour_skin is not None:
+        inside_image = voxel_pixels >= 0
+        behind = np.zeros(len(voxel_pixels), bool)
+        pixels = voxel_pixels[inside_image]
+        seen = free_space.seen_depth.ravel()[pixels]
+        skin = neighbour_skin.ravel()[pixels]
+        gap = voxel_depth[inside_image] - seen
+        behind[inside_image] = (skin > 0) & (seen > 0) & (gap > 0) & (gap < skin)
+        behind = behind.reshape(shape) & ~observed
+        beyond = behind if beyond is None else beyond | behind
     floor = np.zeros(shape[:2])
     if other_points is not None and len(other_points) and frame.has_table:
         others_local = frame.to_local(other_points)
@@ -191,6 +238,8 @@ def observe(
         in_amodal=in_amodal,
         observed=observed,
         floor=floor,
+        voxel_pixels=voxel_pixels.astype(np.int32),
+        beyond=beyond,
     )
 
 
@@ -253,21 +302,14 @@ def _floor_under(observed: np.ndarray, others: np.ndarray, grid: VoxelGrid) -> n
     return np.where(footprint, np.clip(floor, 0.0, None), 0.0)
 
 
-def _project_into(mask: np.ndarray, points_cam: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
-    z = points_cam[:, 2]
-    safe = np.where(z > 1e-6, z, 1.0)
-    u = np.floor(intrinsics.fx * points_cam[:, 0] / safe + intrinsics.cx + 0.5).astype(np.int64)
-    v = np.floor(intrinsics.fy * points_cam[:, 1] / safe + intrinsics.cy + 0.5).astype(np.int64)
-    inside = (z > 1e-6) & (u >= 0) & (u < mask.shape[1]) & (v >= 0) & (v < mask.shape[0])
-    hit = np.zeros(len(points_cam), bool)
-    hit[inside] = mask[v[inside], u[inside]]
-    return hit
-
-
-def finish_occupancy(occupancy: np.ndarray, observation: Observation) -> np.ndarray:
+def finish_occupancy(
+    occupancy: np.ndarray, observation: Observation, *, grow: int = 0, grow_back: int = 0
+) -> np.ndarray:
     """Make a family's proposal consistent with the observation; ``(nx, ny, nz)`` bool.
 
-    Seen-empty voxels are removed, and so is everything below the floor (the table is the
+    With ``grow``, the proposal is first dilated by that many voxels: only its hidden side
+    keeps the growth (the seen side is carved back), which errs on the side of a back that
+    reaches too far rather than not far enough. Seen-empty voxels are removed, and so is everything below the floor (the table is the
     grid's bottom, and where the object is stacked on another, that one's surface),
     voxels holding observed points are added, cavities are filled, and only the pieces that
     touch the observed surface are kept (a carve can cut off slivers that belong to nothing).
@@ -275,6 +317,12 @@ def finish_occupancy(occupancy: np.ndarray, observation: Observation) -> np.ndar
     _, _, zs = observation.grid.axes()
     above_floor = zs[None, None, :] >= observation.floor[:, :, None]
     allowed = ~observation.free & above_floor
+    if observation.beyond is not None:
+        allowed &= ~observation.beyond
+    if grow > 0:
+        occupancy = ndimage.binary_dilation(occupancy, iterations=grow)
+    if grow_back > 0:
+        occupancy = _dilate_along_view(occupancy, observation, grow_back)
     occ = (occupancy & allowed) | observation.observed
     # Filling cavities must not bring back what was carved.
     occ = (ndimage.binary_fill_holes(occ) & allowed) | observation.observed
@@ -291,18 +339,38 @@ def finish_occupancy(occupancy: np.ndarray, observation: Observation) -> np.ndar
     return occ
 
 
+def _dilate_along_view(occupancy: np.ndarray, observation: Observation, voxels: int) -> np.ndarray:
+    """Extend an occupancy by ``voxels`` along the camera's mean viewing ray through the object."""
+    ray = np.median(observation.points, axis=0) - observation.frame.camera_center
+    ray /= max(np.linalg.norm(ray), 1e-9)
+    out = occupancy.copy()
+    for step in range(1, voxels + 1):
+        shift = np.round(ray * step).astype(int)
+        moved = np.zeros_like(occupancy)
+        src = tuple(slice(max(0, -d), occupancy.shape[i] - max(0, d)) for i, d in enumerate(shift))
+        dst = tuple(slice(max(0, d), occupancy.shape[i] - max(0, -d)) for i, d in enumerate(shift))
+        moved[dst] = occupancy[src]
+        out |= moved
+    return out
+
+
 def occupancy_to_mesh(
     occupancy: np.ndarray,
     observation: Observation,
     *,
     smoothing_iterations: int = 3,
     max_faces: int = 6000,
+    snap: bool = True,
+    inflate: float = 0.0,
 ) -> trimesh.Trimesh:
     """The closed mesh of an occupancy, in the camera frame, metres.
 
     Marching cubes on the zero-padded grid always gives a closed surface; Taubin smoothing
     (which keeps the volume) takes off the voxel staircase; vertices pushed below the table
     by smoothing are put back on it. Large meshes are decimated while that keeps them closed.
+    With ``snap``, the surface the camera saw is moved onto the observed points
+    (:func:`snap_to_points`): a voxel that holds a point is wholly occupied, which alone puts
+    the seen surface half a voxel in front of where the points are.
     """
     if not occupancy.any():
         raise ValueError("empty occupancy: nothing to mesh")
@@ -312,23 +380,87 @@ def occupancy_to_mesh(
         mesh = _closed_surface(ndimage.binary_closing(occupancy), observation, 0, None, 1.2)
     if not mesh.is_watertight:
         raise RuntimeError("marching cubes produced an open surface")
-    mesh.apply_transform(observation.frame.matrix)
     if mesh.volume < 0:
         mesh.invert()
+    if snap:
+        snap_to_points(mesh, observation)
+    if inflate > 0:
+        moved = np.asarray(mesh.vertices) + inflate * np.asarray(mesh.vertex_normals)
+        if observation.frame.has_table:
+            moved[:, 2] = np.maximum(moved[:, 2], 0.0)
+        mesh.vertices = moved
+    mesh.apply_transform(observation.frame.matrix)
     return mesh
+
+
+def snap_to_points(
+    mesh: trimesh.Trimesh,
+    observation: Observation,
+    *,
+    radius: float = 1.5,
+    max_shift: float = 1.0,
+    neighbours: int = 8,
+    smoothing: int = 2,
+) -> None:
+    """Move the camera-facing vertices of a closed mesh (support frame, outward normals) onto
+    the observed points, in place.
+
+    A vertex with at least 3 observed points within ``radius`` voxels is moved along its normal
+    by their mean signed offset (weighted by how close each is to the normal line), at most
+    ``max_shift`` voxels; the shifts are then averaged over the mesh's edges ``smoothing``
+    times, so a noisy point does not raise a bump and the seen part blends into the rest.
+    Vertices facing away from the camera stay: a thin object's far side is not the seen one.
+    """
+    voxel = observation.grid.voxel
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    normals = np.asarray(mesh.vertex_normals, dtype=np.float64)
+    towards_camera = observation.frame.camera_center - vertices
+    facing = np.einsum("ij,ij->i", towards_camera, normals) > 0
+    if not facing.any() or len(observation.points) < 3:
+        return
+    tree = cKDTree(observation.points)
+    index = np.flatnonzero(facing)
+    distance, nearest = tree.query(vertices[index], k=neighbours, distance_upper_bound=radius * voxel)
+    found = np.isfinite(distance)
+    nearest = np.where(found, nearest, 0)
+    offset = observation.points[nearest] - vertices[index][:, None, :]
+    along = np.einsum("ijk,ik->ij", offset, normals[index])
+    lateral2 = np.maximum(0.0, np.einsum("ijk,ijk->ij", offset, offset) - along**2)
+    weight = np.where(found, np.exp(-lateral2 / (2.0 * (0.75 * voxel) ** 2)), 0.0)
+    enough = found.sum(axis=1) >= 3
+    total = weight.sum(axis=1)
+    shift = np.zeros(len(vertices))
+    mean = (weight * along).sum(axis=1) / np.maximum(total, 1e-12)
+    shift[index[enough]] = np.clip(mean[enough], -max_shift * voxel, max_shift * voxel)
+    if smoothing > 0:
+        edges = np.asarray(mesh.edges_unique)
+        degree = np.bincount(edges.ravel(), minlength=len(vertices)).astype(np.float64)
+        for _ in range(smoothing):
+            summed = np.bincount(edges[:, 0], shift[edges[:, 1]], len(vertices))
+            summed += np.bincount(edges[:, 1], shift[edges[:, 0]], len(vertices))
+            shift = 0.5 * shift + 0.5 * summed / np.maximum(degree, 1.0)
+    moved = vertices + shift[:, None] * normals
+    if observation.frame.has_table:
+        moved[:, 2] = np.maximum(moved[:, 2], 0.0)
+    mesh.vertices = moved
 
 
 def _closed_surface(
     occupancy: np.ndarray, observation: Observation, smoothing_iterations: int, max_faces: int | None, blur: float
 ) -> trimesh.Trimesh:
     grid = observation.grid
-    padded = np.pad(occupancy.astype(np.float32), 2)
+    # Only the occupied part of the grid is meshed (the grid reaches far behind most objects).
+    occupied = np.nonzero(occupancy.any(axis=(1, 2)))[0], np.nonzero(occupancy.any(axis=(0, 2)))[0]
+    lower = np.array([occupied[0][0], occupied[1][0], np.nonzero(occupancy.any(axis=(0, 1)))[0][0]])
+    upper = np.array([occupied[0][-1], occupied[1][-1], np.nonzero(occupancy.any(axis=(0, 1)))[0][-1]]) + 1
+    cropped = occupancy[lower[0] : upper[0], lower[1] : upper[1], lower[2] : upper[2]]
+    padded = np.pad(cropped.astype(np.float32), 3)
     # A binary field puts the saddle of an ambiguous cube face exactly on the iso-level, where
     # marching cubes joins two sheets in a non-manifold edge; a slight blur breaks those ties
     # (and rounds the voxel staircase).
-    field = ndimage.gaussian_filter(padded, sigma=blur)
+    field = ndimage.gaussian_filter(padded, sigma=blur, mode="constant")
     vertices, faces, _, _ = marching_cubes(field, level=0.5, allow_degenerate=False)
-    local = (vertices - 2.0) * grid.voxel + grid.origin
+    local = (vertices - 3.0 + lower) * grid.voxel + grid.origin
     if observation.frame.has_table:
         local[:, 2] = np.maximum(local[:, 2], 0.0)
     mesh = trimesh.Trimesh(local, faces[:, ::-1], process=True)
