@@ -192,10 +192,18 @@ class ClassicalGenerator:
             table_margin=self.config.table_margin or 0.0,
         )
         others = np.delete(masks, request.object_index, axis=0).any(axis=0) if len(masks) > 1 else None
-        other_points = backproject(frame.depth, frame.intrinsics, others) if others is not None else None
-        if other_points is not None and len(other_points) > _MAX_OTHER_POINTS:
-            pick = np.random.default_rng(0).choice(len(other_points), _MAX_OTHER_POINTS, replace=False)
-            other_points = other_points[pick]
+        other_points, other_labels = None, None
+        if others is not None:
+            per_object = [
+                backproject(frame.depth, frame.intrinsics, mask)
+                for j, mask in enumerate(masks)
+                if j != request.object_index
+            ]
+            other_points = np.concatenate(per_object)
+            other_labels = np.concatenate([np.full(len(p), j) for j, p in enumerate(per_object)])
+            if len(other_points) > _MAX_OTHER_POINTS:
+                pick = np.random.default_rng(0).choice(len(other_points), _MAX_OTHER_POINTS, replace=False)
+                other_points, other_labels = other_points[pick], other_labels[pick]
         return observe(
             request.points,
             request.context.table_plane,
@@ -205,6 +213,7 @@ class ClassicalGenerator:
             voxel_range=(self.config.min_voxel, self.config.max_voxel),
             back_extent=self.config.back_extent,
             other_points=other_points,
+            other_labels=other_labels,
             ray_reach=None
             if self.config.reach_factor is None
             else ray_reach(frame.depth, frame.intrinsics, masks, request.object_index, factor=self.config.reach_factor),

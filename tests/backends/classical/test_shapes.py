@@ -205,3 +205,16 @@ def test_ray_reach_limits_thin_parts_only_inside_the_object():
     # About 1.5 widths: 6 px at 0.6 m / 600 px is 6 mm.
     assert 0.002 <= np.median(stick) <= 0.015
     assert np.median(ray_reach(depth, intrinsics, masks, 1, factor=1.5)[masks[1]]) > 5 * np.median(stick)
+
+
+def test_only_a_neighbour_no_taller_than_the_object_can_carry_it():
+    from scenecomplete.backends.classical.shapes.volume import _could_carry
+
+    rng = np.random.default_rng(0)
+    flat_box = np.column_stack([rng.uniform(0, 0.1, 500), rng.uniform(0, 0.08, 500), rng.uniform(0.03, 0.04, 500)])
+    ball_beside = np.column_stack([rng.uniform(0.1, 0.17, 300), rng.uniform(0, 0.07, 300), rng.uniform(0.0, 0.07, 300)])
+    book_under = np.column_stack([rng.uniform(-0.02, 0.12, 300), rng.uniform(0, 0.1, 300), rng.uniform(0.0, 0.028, 300)])
+    others = np.concatenate([ball_beside, book_under])
+    labels = np.repeat([0, 1], 300)
+    carriers = _could_carry(flat_box, others, labels)
+    assert not carriers[:300].any() and carriers[300:].all()

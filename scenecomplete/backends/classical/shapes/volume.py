@@ -158,6 +158,7 @@ def observe(
     voxel_range: tuple[float, float] = (0.0025, 0.008),
     back_extent: float = 0.8,
     other_points: np.ndarray | None = None,
+    other_labels: np.ndarray | None = None,
     ray_reach: np.ndarray | None = None,
     neighbour_skin: np.ndarray | None = None,
 ) -> Observation:
@@ -175,6 +176,9 @@ def observe(
             can be no deeper than this.
         other_points: ``(M, 3)`` camera-frame points of the other objects, for the floor
             (what this object is stacked on); None: the table is the floor everywhere.
+        other_labels: ``(M,)`` which other object each of ``other_points`` belongs to: only an
+            object whose top is not above this one's bottom can carry it all
+            (:func:`_support_height`); None: every point may be a support.
         ray_reach: ``(H, W)`` metres the object may reach behind the seen surface
             (:func:`~.thickness.ray_reach`); None: no thickness prior.
         neighbour_skin: ``(H, W)`` metres behind the seen surface that belong to another
@@ -228,7 +232,10 @@ def observe(
     floor = np.zeros(shape[:2])
     if other_points is not None and len(other_points) and frame.has_table:
         others_local = frame.to_local(other_points)
-        floor = np.maximum(_floor_under(observed, others_local, grid), _support_height(local, others_local))
+        supports = others_local
+        if other_labels is not None:
+            supports = others_local[_could_carry(local, others_local, np.asarray(other_labels))]
+        floor = np.maximum(_floor_under(observed, others_local, grid), _support_height(local, supports))
     return Observation(
         frame=frame,
         grid=grid,
@@ -241,6 +248,24 @@ def observe(
         voxel_pixels=voxel_pixels.astype(np.int32),
         beyond=beyond,
     )
+
+
+def _could_carry(points: np.ndarray, others: np.ndarray, labels: np.ndarray, *, slack: float = 0.01) -> np.ndarray:
+    """``(M,)`` bool: the other points whose object could carry this one.
+
+    Whatever carries an object lies under it, so its top (98th percentile height) is below the
+    object's top (give or take ``slack``, for a banana draped over a ball): a neighbour that
+    reaches higher stands beside it, whatever part of it shows near the object's footprint
+    (the side of a ball in front of a flat box whose foot it hides). The carrier's top may be
+    above the object's bottom: a leaning or draped object.
+    """
+    top = float(np.quantile(points[:, 2], 0.98))
+    keep = np.zeros(len(others), bool)
+    for label in np.unique(labels):
+        own = labels == label
+        if np.quantile(others[own, 2], 0.98) < top + slack:
+            keep |= own
+    return keep
 
 
 def _support_height(points: np.ndarray, others: np.ndarray, *, grow: float = 0.005) -> float:
