@@ -52,7 +52,7 @@ Proposal = Callable[[Observation, int], np.ndarray]
 _BACK_EXTENSIONS = (0.0, 0.3, 0.6)
 _RADIUS_SCALES = (1.0, 1.1, 0.9)
 _THICKNESSES = (1.0, 0.7, 1.4)
-_WALLS = (0.005, 0.008, 0.0035)
+_WALLS = (0.003, 0.005, 0.002)
 _MAX_OTHER_POINTS = 30000
 """The other objects' points that find what an object is stacked on (a fixed subset)."""
 
@@ -117,7 +117,13 @@ class ClassicalGenerateConfig(BackendConfig):
         ge=0,
         description="Metres behind another object's seen surface that are its body, not this object's (0: off).",
     )
-    grow: int = Field(default=0, ge=0, le=3, description="Voxels the hidden side of every proposal is grown by.")
+    grow: int = Field(
+        default=1,
+        ge=0,
+        le=3,
+        description="Voxels the hidden side of every proposal is grown by: a hidden back that reaches a little too "
+        "far is safer for a grasp planner than one that stops short (dev scenes: GC 56% -> 38% for -0.006 MIoU).",
+    )
     grow_back: int = Field(
         default=0, ge=0, le=6, description="Voxels every proposal is extended by along the camera's viewing ray."
     )

@@ -134,9 +134,11 @@ class ClassicalSelectConfig(BackendConfig):
         description="Reward per unit of the registration fitness (0: the depth terms already measure it).",
     )
     hypothesis_prior: tuple[float, ...] = Field(
-        default=(0.0,),
-        description="Reward added to hypothesis k (the generator's seed k), k < len: the generators' own ranking "
-        "(seed 0 is their best guess), calibrated on a development set; later seeds get 0.",
+        default=(1.0,),
+        description="Reward added to hypothesis k (the generator's seed k), k < len; later seeds get 0. It is the "
+        "generators' own ranking (seed 0 is their best guess): on the development scenes (benchmark seeds "
+        "100-139) every smaller reward for seed 0 lowered MIoU, as the evidence terms only see the visible "
+        "surface (see the module's known limit). Set (0.0,) to let the evidence alone decide.",
     )
     # Search.
     exhaustive_limit: int = Field(

@@ -23,6 +23,9 @@ from scenecomplete.stages.registry import load_backend_config
 CAMERA = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
 REGISTRATION = Registration(pose=Pose.identity(), fitness=1.0, rmse=0.001)
 
+EVIDENCE_ONLY = ClassicalSelectConfig(hypothesis_prior=(0.0,))
+"""The evidence terms alone, without the default preference for seed 0."""
+
 
 def look_at(eye, target) -> np.ndarray:
     """World-from-camera transform of an OpenCV camera at ``eye`` looking at ``target`` (z up)."""
@@ -88,7 +91,7 @@ def box_on_table():
         scene.candidate(0, 1, truth),
         scene.candidate(0, 2, scaled(truth, 0.75)),  # shrunken: misses the measured surface
     ]
-    return scene, candidates, select_scene(scene.context, candidates, ClassicalSelectConfig())
+    return scene, candidates, select_scene(scene.context, candidates, EVIDENCE_ONLY)
 
 
 def test_matching_hypothesis_beats_inflated_and_shrunken(box_on_table) -> None:
@@ -116,12 +119,22 @@ def test_scores_terms_and_ranking_agree(box_on_table) -> None:
             assert 0.0 <= terms[name] <= 1.0
 
 
+def test_default_prior_keeps_seed_zero_unless_the_evidence_clearly_disagrees(box_on_table) -> None:
+    scene, candidates, evidence_only = box_on_table
+    default = select_scene(scene.context, candidates, ClassicalSelectConfig())
+    assert {key: terms["prior"] for key, terms in default.terms.items()} == {(0, 0): 1.0, (0, 1): 0.0, (0, 2): 0.0}
+    gap = evidence_only.scores[(0, 1)] - evidence_only.scores[(0, 0)]
+    assert gap > 0
+    # The inflated seed 0 loses on evidence alone; with the prior it wins exactly when the gap is smaller.
+    assert (default.ranking[0][0] == 0) == (gap < 1.0)
+
+
 def test_below_table_is_penalised(box_on_table) -> None:
     scene, _, _ = box_on_table
     truth = box((0.07, 0.05, 0.10), yaw_deg=20.0)
     sunk = box((0.07, 0.05, 0.16), z=-0.06, yaw_deg=20.0)  # same visible part, reaching 6 cm into the table
     selection = select_scene(
-        scene.context, [scene.candidate(0, 0, sunk), scene.candidate(0, 1, truth)], ClassicalSelectConfig()
+        scene.context, [scene.candidate(0, 0, sunk), scene.candidate(0, 1, truth)], EVIDENCE_ONLY
     )
     assert selection.terms[(0, 0)]["below_table"] > 0.3
     assert selection.ranking[0] == [1, 0]
@@ -137,7 +150,7 @@ def test_floating_hypothesis_loses_to_a_supported_one() -> None:
     slab = box((0.06, 0.06, 0.01), z=0.07)
     scene = Tabletop([truth], LOOKING_DOWN)
     selection = select_scene(
-        scene.context, [scene.candidate(0, 0, slab), scene.candidate(0, 1, truth)], ClassicalSelectConfig()
+        scene.context, [scene.candidate(0, 0, slab), scene.candidate(0, 1, truth)], EVIDENCE_ONLY
     )
     slab_terms, box_terms = selection.terms[(0, 0)], selection.terms[(0, 1)]
     assert slab_terms["depth_inlier"] == pytest.approx(box_terms["depth_inlier"], abs=0.02)
@@ -150,7 +163,7 @@ def test_resting_on_another_object_is_support() -> None:
     top = box((0.06, 0.05, 0.06), z=0.05)
     scene = Tabletop([bottom, top], look_at([0.0, -0.45, 0.5], [0.0, 0.0, 0.0]))
     selection = select_scene(
-        scene.context, [scene.candidate(0, 0, bottom), scene.candidate(1, 0, top)], ClassicalSelectConfig()
+        scene.context, [scene.candidate(0, 0, bottom), scene.candidate(1, 0, top)], EVIDENCE_ONLY
     )
     assert selection.terms[(1, 0)]["floating"] == 0.0
     assert selection.terms[(0, 0)]["supports_others"] == 1.0  # without it the top box would float
@@ -181,7 +194,7 @@ def occluded_pair():
 
 def test_joint_choice_resolves_interpenetrating_best_unaries(occluded_pair) -> None:
     scene, candidates = occluded_pair
-    selection = select_scene(scene.context, candidates, ClassicalSelectConfig())
+    selection = select_scene(scene.context, candidates, EVIDENCE_ONLY)
     terms = selection.terms
     # Alone, each object would take hypothesis 0, and those two interpenetrate ...
     assert terms[(0, 0)]["unary"] > terms[(0, 1)]["unary"]
@@ -195,8 +208,8 @@ def test_joint_choice_resolves_interpenetrating_best_unaries(occluded_pair) -> N
 
 def test_iterated_conditional_modes_agrees_with_exhaustive_search(occluded_pair) -> None:
     scene, candidates = occluded_pair
-    exhaustive = select_scene(scene.context, candidates, ClassicalSelectConfig())
-    iterated = select_scene(scene.context, candidates, ClassicalSelectConfig(exhaustive_limit=1))
+    exhaustive = select_scene(scene.context, candidates, EVIDENCE_ONLY)
+    iterated = select_scene(scene.context, candidates, ClassicalSelectConfig(exhaustive_limit=1, hypothesis_prior=(0.0,)))
     assert iterated.ranking == exhaustive.ranking
     assert iterated.scores == pytest.approx(exhaustive.scores)
 
@@ -205,28 +218,29 @@ def test_iterated_conditional_modes_agrees_with_exhaustive_search(occluded_pair)
 
 
 def test_backend_from_the_registry(box_on_table) -> None:
-    scene, candidates, expected = box_on_table
+    scene, candidates, _ = box_on_table
     selector = load_backend_config("select", "classical").build()
     assert isinstance(selector, ClassicalSelector)
+    expected = select_scene(scene.context, candidates, ClassicalSelectConfig())
     assert selector.select(scene.context, candidates).ranking == expected.ranking
 
 
 def test_object_without_candidates_is_left_out(box_on_table) -> None:
     scene, _, _ = box_on_table
-    assert select_scene(scene.context, [], ClassicalSelectConfig()).ranking == {}
+    assert select_scene(scene.context, [], EVIDENCE_ONLY).ranking == {}
 
 
 def test_unknown_object_is_an_error(box_on_table) -> None:
     scene, candidates, _ = box_on_table
     stray = Candidate(5, 0, candidates[0].mesh_in_camera, REGISTRATION)
     with pytest.raises(SelectionError, match="object 5"):
-        select_scene(scene.context, [stray], ClassicalSelectConfig())
+        select_scene(scene.context, [stray], EVIDENCE_ONLY)
 
 
 def test_duplicate_hypothesis_is_an_error(box_on_table) -> None:
     scene, candidates, _ = box_on_table
     with pytest.raises(SelectionError, match="given twice"):
-        select_scene(scene.context, [candidates[0], candidates[0]], ClassicalSelectConfig())
+        select_scene(scene.context, [candidates[0], candidates[0]], EVIDENCE_ONLY)
 
 
 @pytest.mark.slow
@@ -246,7 +260,7 @@ def test_five_objects_four_hypotheses_each_within_a_second_and_a_half() -> None:
         for h, factor in enumerate((1.0, 1.15, 0.85, 1.05)):
             candidates.append(scene.candidate(k, h, scaled(dense, factor)))
     start = time.perf_counter()
-    selection = select_scene(scene.context, candidates, ClassicalSelectConfig())
+    selection = select_scene(scene.context, candidates, EVIDENCE_ONLY)
     elapsed = time.perf_counter() - start
     assert all(selection.ranking[k][0] == 0 for k in range(5))
     assert elapsed < 1.5
