@@ -6,13 +6,17 @@ the same way, and every inpainter sees the same input construction.
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
+from scenecomplete.errors import SceneCompleteError
 from scenecomplete.model import CameraIntrinsics
-from scenecomplete.stages.contracts import Segment
+from scenecomplete.stages.contracts import GeneratedShape, GenerationInput, Segment
+
+log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------------------- segment
 
@@ -159,6 +163,70 @@ def scale_from_correspondences(observed: np.ndarray, generated: np.ndarray, *, t
     if spread <= 0:
         raise ValueError("generated points are all at one location: the scale is undefined")
     return float(d_obs.mean() / spread)
+
+
+class ScaleEstimationError(SceneCompleteError, RuntimeError):
+    """The observation and the render could not be matched well enough to fix a scale."""
+
+
+@dataclass(frozen=True)
+class ScaleEstimate:
+    """One scale estimate and how it came about.
+
+    Attributes:
+        scale: factor taking the generated mesh to metres.
+        matches: number of correspondences used (0 when none were computed).
+        reason: why the value is what it is, in words (recorded with the result).
+        estimated: False when the value was not measured (a metric shape passed through).
+    """
+
+    scale: float
+    matches: int
+    reason: str
+    estimated: bool
+
+
+Matcher = Callable[[GenerationInput, GeneratedShape], tuple[np.ndarray, np.ndarray]]
+"""``(request, shape) -> (observed (M, 3) camera-frame points, generated (M, 3) mesh-frame points)``."""
+
+
+def estimate_scale(
+    request: GenerationInput,
+    shape: GeneratedShape,
+    match: Matcher,
+    *,
+    trust_metric: bool,
+    min_matches: int,
+    trim: float,
+    descriptor: str,
+) -> ScaleEstimate:
+    """The scale policy every scale backend shares; only the matcher differs.
+
+    A metric shape keeps 1.0 when ``trust_metric`` (its scale is known exactly, an estimate can
+    only add error). Otherwise the matched points give :func:`scale_from_correspondences`. A
+    metric shape whose matching fails keeps 1.0 and says why; a non-metric shape whose matching
+    fails raises :class:`ScaleEstimationError`, because any number returned then would be a
+    guess. ``descriptor`` names the matches in messages ("DINOv2 patch").
+    """
+    if shape.metric and trust_metric:
+        return ScaleEstimate(1.0, 0, "metric shape passed through (trust_metric)", estimated=False)
+    try:
+        observed, generated = match(request, shape)
+        if len(observed) < min_matches:
+            raise ScaleEstimationError(
+                f"object {request.object_index}: only {len(observed)} {descriptor} matches between the "
+                f"observation and the render (need {min_matches})"
+            )
+        value = scale_from_correspondences(observed, generated, trim=trim)
+    except (ScaleEstimationError, ValueError) as error:
+        if shape.metric:
+            reason = f"metric shape kept at scale 1.0: estimate failed ({error})"
+            log.warning("object %d: %s", request.object_index, reason)
+            return ScaleEstimate(1.0, 0, reason, estimated=False)
+        if isinstance(error, ScaleEstimationError):
+            raise
+        raise ScaleEstimationError(f"object {request.object_index}: scale estimate failed: {error}") from error
+    return ScaleEstimate(value, len(observed), f"{len(observed)} {descriptor} matches", estimated=True)
 
 
 # ---------------------------------------------------------------------------- lift

@@ -41,18 +41,18 @@ import numpy as np
 from pydantic import Field
 from scipy.spatial import cKDTree
 
-from scenecomplete.errors import SceneCompleteError
 from scenecomplete.geometry.render import render_mesh
 from scenecomplete.model import CameraIntrinsics
 from scenecomplete.stages.contracts import GeneratedShape, GenerationInput
 from scenecomplete.stages.registry import BackendConfig
-from scenecomplete.stages.shared import lift_pixels, scale_from_correspondences
+from scenecomplete.stages.shared import (
+    ScaleEstimate,
+    ScaleEstimationError,
+    estimate_scale,
+    lift_pixels,
+)
 
 log = logging.getLogger(__name__)
-
-
-class ScaleEstimationError(SceneCompleteError, RuntimeError):
-    """The observation and the render could not be matched well enough to fix a scale."""
 
 
 class ClassicalScaleConfig(BackendConfig):
@@ -106,23 +106,6 @@ class ClassicalScaleConfig(BackendConfig):
         return ClassicalScaler(self)
 
 
-@dataclass(frozen=True)
-class ScaleEstimate:
-    """One scale estimate and how it came about.
-
-    Attributes:
-        scale: factor taking the generated mesh to metres.
-        matches: number of correspondences used (0 when none were computed).
-        reason: why the value is what it is, in words (recorded with the result).
-        estimated: False when the value was not measured (a metric shape passed through).
-    """
-
-    scale: float
-    matches: int
-    reason: str
-    estimated: bool
-
-
 class ClassicalScaler:
     """The ``scale`` stage's classical backend (see the module docstring)."""
 
@@ -142,26 +125,14 @@ class ClassicalScaler:
         non-metric shape whose matching fails raises :class:`ScaleEstimationError`, because any
         number returned then would be a guess.
         """
-        if shape.metric and self.config.trust_metric:
-            return ScaleEstimate(1.0, 0, "metric shape passed through (trust_metric)", estimated=False)
-        try:
-            observed, generated = match_observation_to_render(request, shape, self.config)
-            if len(observed) < self.config.min_matches:
-                raise ScaleEstimationError(
-                    f"object {request.object_index}: only {len(observed)} descriptor matches between the "
-                    f"observation and the render (need {self.config.min_matches})"
-                )
-            value = scale_from_correspondences(observed, generated, trim=self.config.trim)
-        except (ScaleEstimationError, ValueError) as error:
-            if shape.metric:
-                reason = f"metric shape kept at scale 1.0: estimate failed ({error})"
-                log.warning("object %d: %s", request.object_index, reason)
-                return ScaleEstimate(1.0, 0, reason, estimated=False)
-            if isinstance(error, ScaleEstimationError):
-                raise
-            raise ScaleEstimationError(f"object {request.object_index}: scale estimate failed: {error}") from error
-        return ScaleEstimate(
-            value, len(observed), f"{len(observed)} dense classical-descriptor matches", estimated=True
+        return estimate_scale(
+            request,
+            shape,
+            lambda request, shape: match_observation_to_render(request, shape, self.config),
+            trust_metric=self.config.trust_metric,
+            min_matches=self.config.min_matches,
+            trim=self.config.trim,
+            descriptor="dense classical-descriptor",
         )
 
 

@@ -32,7 +32,6 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 from pydantic import Field
 
-from scenecomplete.backends.classical.scale import ScaleEstimate, ScaleEstimationError
 from scenecomplete.backends.foundation._common import (
     TorchBackendConfig,
     Weights,
@@ -46,10 +45,12 @@ from scenecomplete.geometry.render import render_mesh
 from scenecomplete.model import CameraIntrinsics
 from scenecomplete.stages.contracts import GeneratedShape, GenerationInput
 from scenecomplete.stages.shared import (
+    ScaleEstimate,
+    ScaleEstimationError,
     bounding_box,
     enlarge_box,
+    estimate_scale,
     lift_pixels,
-    scale_from_correspondences,
 )
 
 if TYPE_CHECKING:
@@ -171,25 +172,15 @@ class Dinov2Scaler:
         A metric shape whose matching fails keeps 1.0 and says why; a non-metric one raises
         :class:`ScaleEstimationError`.
         """
-        if shape.metric and self.config.trust_metric:
-            return ScaleEstimate(1.0, 0, "metric shape passed through (trust_metric)", estimated=False)
-        try:
-            observed, generated = self.match(request, shape)
-            if len(observed) < self.config.min_matches:
-                raise ScaleEstimationError(
-                    f"object {request.object_index}: only {len(observed)} DINOv2 matches between the observation "
-                    f"and the render (need {self.config.min_matches})"
-                )
-            value = scale_from_correspondences(observed, generated, trim=self.config.trim)
-        except (ScaleEstimationError, ValueError) as error:
-            if shape.metric:
-                reason = f"metric shape kept at scale 1.0: estimate failed ({error})"
-                log.warning("object %d: %s", request.object_index, reason)
-                return ScaleEstimate(1.0, 0, reason, estimated=False)
-            if isinstance(error, ScaleEstimationError):
-                raise
-            raise ScaleEstimationError(f"object {request.object_index}: scale estimate failed: {error}") from error
-        return ScaleEstimate(value, len(observed), f"{len(observed)} DINOv2 patch matches", estimated=True)
+        return estimate_scale(
+            request,
+            shape,
+            self.match,
+            trust_metric=self.config.trust_metric,
+            min_matches=self.config.min_matches,
+            trim=self.config.trim,
+            descriptor="DINOv2 patch",
+        )
 
     def match(self, request: GenerationInput, shape: GeneratedShape) -> tuple[np.ndarray, np.ndarray]:
         """Matched 3D points: ``(M, 3)`` observed (camera frame, metres) and ``(M, 3)`` generated (mesh frame).

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from scenecomplete.backends.classical.scale import ScaleEstimationError
+from scenecomplete.stages.shared import ScaleEstimationError
 from scenecomplete.backends.foundation import _common
 from scenecomplete.backends.foundation.dino_scale import (
     Dinov2ScaleConfig,
@@ -122,7 +122,7 @@ def test_a_metric_shape_is_passed_through_or_estimated(config, scene):
 def test_too_few_matches_is_an_error_not_a_guess(config, scene):
     request, box = scene
     strict = Dinov2ScaleConfig(**{**config.model_dump(), "min_matches": 10_000}).build()
-    with pytest.raises(ScaleEstimationError, match="DINOv2 matches"):
+    with pytest.raises(ScaleEstimationError, match="DINOv2 patch matches"):
         strict.estimate(request, generated(box, 2.0))
 
 
