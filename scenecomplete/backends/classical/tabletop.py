@@ -118,7 +118,7 @@ class TabletopParams(BaseModel):
         default=0.012, ge=0, description="Objects must reach this height above the table, metres."
     )
     bridge_gap_fraction: float = Field(
-        default=0.04,
+        default=0.08,
         ge=0,
         description="Widest occluder that may split one object in two, as a fraction of the image size.",
     )

@@ -17,10 +17,12 @@ from scenecomplete.geometry.plane import plane_angle_deg
 from scenecomplete.model import RGBDFrame
 from scenecomplete.stages.shared import mask_iou
 from tests.backends.classical.tabletop_scenes import (
+    Primitive,
     cluttered_scene,
     empty_table_scene,
     flush_boxes_scene,
     no_plane_scene,
+    render,
     wall_scene,
 )
 
@@ -169,3 +171,15 @@ def test_colour_distance_tolerates_shading_not_hue():
     assert colour_distance(red, 0.45 * red) < 10.0  # the same red, lit and in shade
     assert colour_distance(red, [35.0, 75.0, 200.0]) > 30.0
     assert colour_distance([235.0, 235.0, 230.0], [30.0, 30.0, 32.0]) > 10.0  # white vs black
+
+
+def test_an_object_cut_in_two_by_a_nearer_one_is_one_object():
+    # A bottle standing in front of a long box hides its middle (about 40 px at this distance).
+    long_box = Primitive("box", (0.30, 0.05, 0.05), (0.0, 0.10), (220, 200, 40), "yellow")
+    bottle = Primitive("cylinder", (0.018, 0.14), (0.0, 0.0), (40, 70, 200), "blue")
+    scene = render([long_box, bottle], np.random.default_rng(0))
+    analysis = analyze_tabletop(scene.frame)
+    assert len(analysis.objects) == 2
+    assert best_iou_per_truth(analysis.objects, scene.masks).min() >= 0.8
+    # Bridging only narrower occluders leaves the box in two pieces.
+    assert len(analyze_tabletop(scene.frame, TabletopParams(bridge_gap_fraction=0.03)).objects) == 3
