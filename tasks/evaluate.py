@@ -10,11 +10,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
 from prefect import task
 
 from scenecomplete.benchmark.baselines import Reconstruction
-from scenecomplete.benchmark.run import score_scene
+from scenecomplete.benchmark.run import manifest_reconstructions, score_scene
 from scenecomplete.datasets import open_dataset
 from scenecomplete.evaluation import MetricsConfig
 from scenecomplete.model import SceneManifest, SceneSample, SceneStatus
@@ -29,23 +28,11 @@ class CommittedReconstruction:
         self.store = store
         self.manifest = manifest
         self.last_timings = {t.stage: t.seconds for t in manifest.timings}
+        self.last_hypotheses: list = []
 
     def __call__(self, sample: SceneSample) -> dict[str, Reconstruction]:
-        chosen, seed0, masks = [], [], []
-        for placed in self.manifest.objects:
-            masks.append(self.store.get_mask(placed.mask.mask))
-            chosen.append(self._placed(placed.hypotheses[0]))
-            seed0.append(self._placed(min(placed.hypotheses, key=lambda h: h.provenance.seed or 0)))
-        stack = np.stack(masks) if masks else np.zeros((0, *sample.frame.shape), dtype=bool)
-        out = {"pipeline": Reconstruction(chosen, stack, [None] * len(chosen), None)}
-        if any(len(placed.hypotheses) > 1 for placed in self.manifest.objects):
-            out["pipeline_seed0"] = Reconstruction(seed0, stack, [None] * len(seed0), None)
-        return out
-
-    def _placed(self, hypothesis):
-        mesh = self.store.get_mesh(hypothesis.mesh)
-        mesh.apply_transform(hypothesis.pose.as_matrix())
-        return mesh
+        produced, self.last_hypotheses = manifest_reconstructions(self.store, self.manifest, sample.frame.shape)
+        return produced
 
 
 @task(name="score-scene", task_run_name="score-{scene_id}", **retry_options({}))

@@ -13,8 +13,11 @@ from scenecomplete.storage.codecs import encode_png
 
 
 def _label(method: str) -> str:
-    if method.endswith("_seed0"):
-        return f"{LABELS.get(method[:-6], method[:-6])} (seed 0 only)"
+    from scenecomplete.benchmark.run import VARIANTS, base_method
+
+    base = base_method(method)
+    if base != method:
+        return f"{LABELS.get(base, base)} ({VARIANTS[method[len(base):]]})"
     return LABELS.get(method, method)
 
 

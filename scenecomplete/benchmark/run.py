@@ -17,11 +17,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import trimesh
 
-from scenecomplete.benchmark.baselines import BASELINES, Reconstruction, estimate_table_plane
+from scenecomplete.benchmark.baselines import (
+    BASELINES,
+    Reconstruction,
+    estimate_table_plane,
+)
 from scenecomplete.datasets import open_dataset
 from scenecomplete.datasets.io import join_url
 from scenecomplete.evaluation import MetricsConfig, scene_metrics
+from scenecomplete.evaluation.matching import match_by_masks
+from scenecomplete.evaluation.volume import MeshOccupancy, joint_bounds, sample_box
 from scenecomplete.model import SceneSample
 
 DEFAULT_SET_VERSION = "v2"
@@ -67,8 +74,21 @@ def _category(name: str) -> str:
     return ycb_category(name) if name in ycb_object_names() else "other"
 
 
+VARIANTS = {"_seed0": "seed 0 only", "_best_of_k": "best of K hypotheses, picked with the ground truth"}
+"""Method-name suffixes of the pipeline's comparison rows, with their report labels."""
+
+
+def base_method(method: str) -> str:
+    """The method a comparison row belongs to (``pipeline_seed0`` -> ``pipeline``)."""
+    for suffix in VARIANTS:
+        if method.endswith(suffix):
+            return method[: -len(suffix)]
+    return method
+
+
 class PipelineMethod:
-    """The pipeline as a benchmark method; also yields the seed-0-only scene for comparison."""
+    """The pipeline as a benchmark method; also yields the seed-0-only scene for comparison and
+    keeps every object's hypotheses (``last_hypotheses``) for the best-of-K row."""
 
     def __init__(
         self, out_dir: Path, profile: str, seeds: int, overrides: dict[str, Any] | None = None, workers: int = 1
@@ -79,6 +99,7 @@ class PipelineMethod:
         self.config = load_pipeline_config(profile, seeds=seeds, overrides=overrides)
         self.store = ArtifactStore(str(out_dir / "pipeline-store"))
         self.last_timings: dict[str, float] = {}
+        self.last_hypotheses: list[list[trimesh.Trimesh]] = []
         self.workers = workers
 
     def __call__(self, sample: SceneSample) -> dict[str, Reconstruction]:
@@ -86,23 +107,34 @@ class PipelineMethod:
 
         manifest = reconstruct_frame(sample.frame, self.config, self.store, workers=self.workers)
         self.last_timings = {t.stage: t.seconds for t in manifest.timings}
-        plane = None
-        chosen, seed0, masks = [], [], []
-        for placed in manifest.objects:
-            masks.append(self.store.get_mask(placed.mask.mask))
-            chosen.append(self._placed(placed.hypotheses[0]))
-            first = min(placed.hypotheses, key=lambda h: h.provenance.seed or 0)
-            seed0.append(self._placed(first))
-        stack = np.stack(masks) if masks else np.zeros((0, *sample.frame.shape), dtype=bool)
-        out = {"pipeline": Reconstruction(chosen, stack, [None] * len(chosen), plane)}
-        if self.config.seeds > 1:
-            out["pipeline_seed0"] = Reconstruction(seed0, stack, [None] * len(seed0), plane)
-        return out
+        produced, self.last_hypotheses = manifest_reconstructions(self.store, manifest, sample.frame.shape)
+        return produced
 
-    def _placed(self, hypothesis):
-        mesh = self.store.get_mesh(hypothesis.mesh)
+
+def manifest_reconstructions(
+    store: Any, manifest: Any, shape: tuple[int, int]
+) -> tuple[dict[str, Reconstruction], list[list[trimesh.Trimesh]]]:
+    """A committed scene as benchmark rows (``pipeline``, and ``pipeline_seed0`` when there are
+    several hypotheses), and every object's placed hypotheses, ranked best first."""
+
+    def placed(hypothesis) -> trimesh.Trimesh:
+        mesh = store.get_mesh(hypothesis.mesh)
         mesh.apply_transform(hypothesis.pose.as_matrix())
         return mesh
+
+    chosen, seed0, masks, hypotheses = [], [], [], []
+    for obj in manifest.objects:
+        masks.append(store.get_mask(obj.mask.mask))
+        meshes = [placed(h) for h in obj.hypotheses]
+        hypotheses.append(meshes)
+        chosen.append(meshes[0])
+        first = min(range(len(obj.hypotheses)), key=lambda k: obj.hypotheses[k].provenance.seed or 0)
+        seed0.append(meshes[first])
+    stack = np.stack(masks) if masks else np.zeros((0, *shape), dtype=bool)
+    out = {"pipeline": Reconstruction(chosen, stack, [None] * len(chosen), None)}
+    if any(len(obj.hypotheses) > 1 for obj in manifest.objects):
+        out["pipeline_seed0"] = Reconstruction(seed0, stack, [None] * len(seed0), None)
+    return out, hypotheses
 
 
 def run_benchmark(
@@ -154,6 +186,38 @@ def run_benchmark(
     return summary
 
 
+def best_of_hypotheses(
+    gt_meshes: Sequence[trimesh.Trimesh],
+    gt_masks: np.ndarray,
+    recon: Reconstruction,
+    hypotheses: Sequence[Sequence[trimesh.Trimesh]],
+    *,
+    samples: int = 100_000,
+) -> Reconstruction:
+    """Each object's hypothesis of highest volume IoU with its matched ground truth.
+
+    An upper bound on what selection could reach with these hypotheses (it sees no ground
+    truth); an object matched to none keeps its selected hypothesis.
+    """
+    meshes = list(recon.meshes)
+    if len(recon.masks):
+        matching = match_by_masks(gt_masks, recon.masks)
+        rng = np.random.default_rng(0)
+        for gt_index, recon_index in matching.pairs:
+            candidates = hypotheses[recon_index]
+            if len(candidates) < 2:
+                continue
+            truth = gt_meshes[gt_index]
+            points = sample_box(joint_bounds([truth, *candidates]), samples, rng)
+            inside_truth = MeshOccupancy(truth).contains(points)
+            ious = []
+            for candidate in candidates:
+                inside = MeshOccupancy(candidate).contains(points)
+                ious.append((inside & inside_truth).sum() / max(1, (inside | inside_truth).sum()))
+            meshes[recon_index] = candidates[int(np.argmax(ious))]
+    return Reconstruction(meshes, recon.masks, list(recon.source_index), recon.table_plane)
+
+
 def score_scene(
     sample: SceneSample,
     dataset_url: str,
@@ -189,6 +253,10 @@ def score_scene(
             seconds["pipeline"] = time.perf_counter() - started
             reconstructions.update(produced)
             record["stage_seconds"] = pipeline.last_timings
+            if "pipeline_seed0" in produced:
+                reconstructions["pipeline_best_of_k"] = best_of_hypotheses(
+                    gt_meshes, gt_masks, produced["pipeline"], pipeline.last_hypotheses
+                )
         else:
             reconstructions[method] = BASELINES[method](sample)
             seconds[method] = time.perf_counter() - started
@@ -207,7 +275,12 @@ def score_scene(
 
 
 def aggregate(per_scene: list[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
-    names = sorted({m for record in per_scene for m in record["methods"]}, key=lambda m: list(methods).index(m.split("_seed0")[0]) if m.split("_seed0")[0] in methods else 99)
+    def order(method: str) -> tuple[int, int]:
+        base = base_method(method)
+        position = list(methods).index(base) if base in methods else len(methods)
+        return position, 0 if method == base else 1 + list(VARIANTS).index(method[len(base) :])
+
+    names = sorted({m for record in per_scene for m in record["methods"]}, key=order)
     table: dict[str, dict[str, float]] = {}
     categories: dict[str, dict[str, list[float]]] = {}
     for method in names:

@@ -34,3 +34,26 @@ def test_baselines_are_scored_and_reported(tiny_set, tmp_path):
     assert len(list((tmp_path / "previews").glob("*.png"))) == 1
     scene = json.loads(next((tmp_path / "scenes").glob("*.json")).read_text())
     assert {o["category"] for o in scene["objects"]} <= {"box", "cylinder", "fruit", "tool", "concave", "other"}
+
+
+def test_best_of_hypotheses_picks_each_objects_closest_hypothesis_by_ground_truth():
+    import numpy as np
+    import trimesh
+
+    from scenecomplete.benchmark.baselines import Reconstruction
+    from scenecomplete.benchmark.report import _label
+    from scenecomplete.benchmark.run import base_method, best_of_hypotheses
+
+    truth = trimesh.creation.box(extents=(0.06, 0.04, 0.08))
+    shrunk = trimesh.creation.box(extents=(0.03, 0.02, 0.04))
+    shifted = truth.copy().apply_translation([0.03, 0.0, 0.0])
+    stray = trimesh.creation.icosphere(radius=0.02).apply_translation([0.3, 0.0, 0.0])
+    masks = np.zeros((2, 20, 20), bool)
+    masks[0, 2:10, 2:10] = True
+    masks[1, 12:18, 12:18] = True  # matches no ground-truth object
+    selected = Reconstruction([shrunk, stray], masks, [None, None], None)
+    best = best_of_hypotheses([truth], masks[:1], selected, [[shrunk, truth, shifted], [stray, shrunk]], samples=20_000)
+    assert best.meshes[0] is truth
+    assert best.meshes[1] is stray
+    assert base_method("pipeline_best_of_k") == "pipeline" and base_method("pipeline_seed0") == "pipeline"
+    assert "best of K" in _label("pipeline_best_of_k") and _label("pipeline_seed0").endswith("(seed 0 only)")

@@ -59,7 +59,7 @@ def test_evaluate_dataset_scores_every_scene_beside_the_baselines(box_bop, tmp_p
     assert state.is_completed()
     result = state.result()
     assert sorted(result["scenes"]) == ["test-000000-000000", "test-000001-000000"]
-    assert set(result["methods"]) == {"pipeline", "pipeline_seed0", "partial", "hull_extrude"}
+    assert set(result["methods"]) == {"pipeline", "pipeline_seed0", "pipeline_best_of_k", "partial", "hull_extrude"}
     pipeline = result["methods"]["pipeline"]
     # Boxes extruded back to the table around 8 cm cubes: overlapping, not equal.
     assert 0.2 < pipeline["miou"] < 0.9 and pipeline["objects"] == 3
