@@ -97,10 +97,10 @@ class ClassicalGenerateConfig(BackendConfig):
         description="Families by seed: seed s uses families[s % len]; the first is the default (seed 0).",
     )
     free_margin: float = Field(
-        default=0.005, gt=0, description="Metres a point must lie in front of the seen depth to be empty."
+        default=0.003, gt=0, description="Metres a point must lie in front of the seen depth to be empty."
     )
     cells_across: int = Field(
-        default=36, ge=8, le=128, description="Voxels across the object's largest observed dimension."
+        default=30, ge=8, le=128, description="Voxels across the object's largest observed dimension."
     )
     min_voxel: float = Field(default=0.0025, gt=0, description="Smallest voxel edge, metres.")
     max_voxel: float = Field(default=0.008, gt=0, description="Largest voxel edge, metres.")

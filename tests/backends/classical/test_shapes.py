@@ -137,8 +137,12 @@ def test_mirror_is_an_involution_and_the_box_has_a_clean_symmetry_plane(box_obse
     points = box_observation.points
     normal = np.array([0.6, 0.8])
     assert np.allclose(mirror(mirror(points, normal, 0.01), normal, 0.01), points)
-    best = score_planes(box_observation)[0]
-    assert best.violation < 0.1 and best.agreement > 0.3
+    planes = score_planes(box_observation)
+    best = planes[0]
+    # Sensor noise puts some mirrored points a few millimetres into seen-empty space (the carve
+    # margin is 3 mm); a wrong plane puts a large share of them there.
+    assert best.violation < 0.15 and best.agreement > 0.3
+    assert max(plane.violation for plane in planes) > 2 * best.violation
 
 
 def test_cavity_is_found_in_a_cup_and_not_in_a_box(box_observation):
