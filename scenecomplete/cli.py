@@ -137,11 +137,14 @@ def benchmark(
     seeds: Annotated[int, typer.Option(help="Hypotheses per object for the pipeline method.")] = 4,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
     workers: Annotated[int, typer.Option(help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
+    split: Annotated[str, typer.Option(help="Generated set without --dataset: test (20 scenes) or dev (40, for tuning).")] = "test",
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one pipeline setting: stage.field=value.")] = None,
 ) -> None:
     """Score methods on a benchmark set: MIoU, CD, MMD-EMD, GC, per object and per category.
 
     Writes OUT/report.md (the paper's table and the ratios to PartialDecomp), summary.json,
-    scenes/*.json, plots and previews/. The default set is built once under the user cache.
+    scenes/*.json, plots and previews/. The generated sets are built once under the user cache;
+    tune on ``--split dev`` and report ``--split test``.
     """
     from pathlib import Path
 
@@ -150,6 +153,10 @@ def benchmark(
     from scenecomplete.benchmark.run import run_benchmark
 
     methods = method or ["partial", "partial_hull", "hull_extrude", "oracle", "pipeline"]
+    from scenecomplete.benchmark.run import SPLITS
+
+    if split not in SPLITS:
+        raise typer.BadParameter(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
     try:
         with Progress(console=console) as progress:
             bar = progress.add_task("benchmark", total=limit)
@@ -158,7 +165,8 @@ def benchmark(
                 progress.update(bar, description=f"scene {scene_id}", advance=1)
 
             summary = run_benchmark(Path(out), dataset_url=dataset, methods=methods, profile=profile, seeds=seeds,
-                                    limit=limit, progress=advance, workers=workers)
+                                    limit=limit, progress=advance, workers=workers, split=split,
+                                    overrides=_parse_overrides(set_ or []))
     except SceneCompleteError as error:
         _fail(error)
     out_table = Table(title=f"{summary['scenes']} scene(s) — {out}/report.md")

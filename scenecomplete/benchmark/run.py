@@ -34,16 +34,29 @@ from scenecomplete.model import SceneSample
 DEFAULT_SET_VERSION = "v2"
 
 
-def default_set_root() -> Path:
+DEV_SEEDS: tuple[int, ...] = tuple(range(100, 140))
+"""Seeds of the development set: 40 scenes drawn like the default set's, for tuning, so the
+default (test) set's numbers are not tuned on."""
+
+SPLITS = ("test", "dev")
+
+
+def default_set_root(split: str = "test") -> Path:
     base = Path(os.environ.get("SCENECOMPLETE_CACHE", Path.home() / ".cache" / "scenecomplete"))
-    return base / "benchmark" / f"default-{DEFAULT_SET_VERSION}"
+    if split not in SPLITS:
+        raise ValueError(f"unknown benchmark split {split!r} (known: {', '.join(SPLITS)})")
+    name = f"default-{DEFAULT_SET_VERSION}" if split == "test" else f"dev-{DEFAULT_SET_VERSION}"
+    return base / "benchmark" / name
 
 
-def ensure_default_set(root: Path | None = None, seeds: Sequence[int] | None = None) -> Path:
-    """Write the default benchmark set once; a marker written last says it is complete."""
+def ensure_default_set(root: Path | None = None, seeds: Sequence[int] | None = None, *, split: str = "test") -> Path:
+    """Write a generated benchmark set once (``split`` "test": the default 20 scenes; "dev":
+    the 40 development scenes); a marker written last says it is complete."""
     from scenecomplete.benchmark.scenes import DEFAULT_SEEDS, write_benchmark_set
 
-    root = root or default_set_root()
+    if seeds is None and split == "dev":
+        seeds = DEV_SEEDS
+    root = root or default_set_root(split)
     marker = root / "COMPLETE.json"
     if marker.exists():
         return root
@@ -150,17 +163,24 @@ def run_benchmark(
     progress: Callable[[str], None] | None = None,
     previews: int = 3,
     workers: int = 1,
+    split: str = "test",
+    overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Score ``methods`` on every frame; write results under ``out_dir``; return the aggregate."""
+    """Score ``methods`` on every frame; write results under ``out_dir``; return the aggregate.
+
+    Without ``dataset_url`` the generated set of ``split`` is used. ``overrides`` are the
+    pipeline method's ``stage.field`` settings (as ``scenecomplete run --set``).
+    """
     from scenecomplete.benchmark import report
 
     out_dir = Path(out_dir)
     (out_dir / "scenes").mkdir(parents=True, exist_ok=True)
-    dataset_url = dataset_url or str(ensure_default_set())
+    # The configuration first: a bad setting fails before minutes of building a set.
+    pipeline = PipelineMethod(out_dir, profile, seeds, overrides, workers=workers) if "pipeline" in methods else None
+    dataset_url = dataset_url or str(ensure_default_set(split=split))
     reader = open_dataset(dataset_url, layout)
     scene_ids = reader.scene_ids()[: limit or None]
     metrics = metrics or MetricsConfig()
-    pipeline = PipelineMethod(out_dir, profile, seeds, workers=workers) if "pipeline" in methods else None
     per_scene: list[dict[str, Any]] = []
     for position, scene_id in enumerate(scene_ids):
         if progress:

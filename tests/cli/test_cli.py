@@ -38,3 +38,22 @@ def test_run_rejects_an_unknown_profile(tmp_path):
     result = runner.invoke(app, ["run", str(tmp_path), "--out", str(tmp_path / "out"), "--profile", "nope"])
     assert result.exit_code == 2
     assert "unknown profile 'nope'" in result.output
+
+
+def test_benchmark_rejects_a_bad_setting_before_building_any_set(tmp_path, monkeypatch):
+    monkeypatch.setenv("SCENECOMPLETE_CACHE", str(tmp_path / "cache"))
+    result = runner.invoke(app, ["benchmark", "--out", str(tmp_path / "b"), "--split", "dev", "--set", "generate.voxel_size=0.004"])
+    assert result.exit_code != 0
+    assert "voxel_size" in result.output
+    assert not (tmp_path / "cache").exists()
+    result = runner.invoke(app, ["benchmark", "--out", str(tmp_path / "b"), "--split", "train"])
+    assert result.exit_code == 2 and "--split must be one of test, dev" in result.output
+
+
+def test_the_dev_split_is_its_own_set_of_other_seeds(tmp_path, monkeypatch):
+    from scenecomplete.benchmark.run import DEV_SEEDS, default_set_root
+    from scenecomplete.benchmark.scenes import DEFAULT_SEEDS
+
+    monkeypatch.setenv("SCENECOMPLETE_CACHE", str(tmp_path))
+    assert default_set_root("dev") != default_set_root("test")
+    assert not set(DEV_SEEDS) & set(DEFAULT_SEEDS) and len(DEV_SEEDS) == 40
