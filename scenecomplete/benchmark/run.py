@@ -87,7 +87,7 @@ def _category(name: str) -> str:
     return ycb_category(name) if name in ycb_object_names() else "other"
 
 
-VARIANTS = {"_seed0": "seed 0 only", "_best_of_k": "best of K hypotheses, picked with the ground truth"}
+VARIANTS = {"_seed0": "seed 0 only", "_best_of_k": "each object's best of K, picked with the ground truth"}
 """Method-name suffixes of the pipeline's comparison rows, with their report labels."""
 
 
@@ -216,8 +216,10 @@ def best_of_hypotheses(
 ) -> Reconstruction:
     """Each object's hypothesis of highest volume IoU with its matched ground truth.
 
-    An upper bound on what selection could reach with these hypotheses (it sees no ground
-    truth); an object matched to none keeps its selected hypothesis.
+    It shows how good the generators' hypotheses are, object by object, beside what selection
+    (which sees no ground truth) made of them. It is not an upper bound on the scene MIoU,
+    which scores the union of all objects: an object's best hypothesis alone can spill into
+    its neighbours' volume. An object matched to none keeps its selected hypothesis.
     """
     meshes = list(recon.meshes)
     if len(recon.masks):
