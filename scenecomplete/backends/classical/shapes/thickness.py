@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from scenecomplete.model import CameraIntrinsics
 
@@ -130,7 +131,5 @@ def beyond_reach(
     far = far.reshape(observed.shape)
     # Observed voxels stand for their column below them (their 3x3 neighbourhood of columns).
     above = np.flip(np.logical_or.accumulate(np.flip(observed, axis=2), axis=2), axis=2)
-    from scipy import ndimage
-
     above = ndimage.binary_dilation(above, np.ones((3, 3, 1), bool))
     return far & ~above
