@@ -143,3 +143,21 @@ def test_too_few_points_is_an_error(generator, box_scene):
     sparse = GenerationInput(object_index=0, context=given.context, amodal=given.amodal, points=given.points[:5])
     with pytest.raises(ValueError, match="too few observed points"):
         generator.generate(sparse, seed=0)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{"grow": 0}, {"grow": 2}, {"grow_back": 2}, {"inflate": 0.003}, {"table_margin": 0.002}, {"snap": False}],
+    ids=lambda options: next(iter(options)),
+)
+def test_optional_finishing_steps_keep_the_shape_closed_and_on_the_box(box_scene, generator, options):
+    given = request_for(box_scene)
+    default = generator.generate(given, seed=0).mesh
+    varied = ClassicalGenerateConfig(**options).build().generate(given, seed=0).mesh
+    assert varied.is_watertight
+    assert volume_iou(varied, truth_in_camera(BOX)) >= 0.6
+    # Growing, extending along the view and inflating only ever add volume.
+    if options.get("grow", 1) > 1 or "grow_back" in options or "inflate" in options:
+        assert varied.volume > default.volume
+    if options.get("grow") == 0:
+        assert varied.volume < default.volume
