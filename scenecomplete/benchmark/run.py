@@ -28,7 +28,7 @@ from scenecomplete.datasets import open_dataset
 from scenecomplete.datasets.io import join_url
 from scenecomplete.evaluation import MetricsConfig, scene_metrics
 from scenecomplete.evaluation.matching import match_by_masks
-from scenecomplete.evaluation.volume import MeshOccupancy, joint_bounds, sample_box
+from scenecomplete.evaluation.volume import object_iou
 from scenecomplete.model import SceneSample
 
 DEFAULT_SET_VERSION = "v2"
@@ -223,20 +223,15 @@ def best_of_hypotheses(
     """
     meshes = list(recon.meshes)
     if len(recon.masks):
-        matching = match_by_masks(gt_masks, recon.masks)
-        rng = np.random.default_rng(0)
-        for gt_index, recon_index in matching.pairs:
+        for gt_index, recon_index in match_by_masks(gt_masks, recon.masks).pairs:
             candidates = hypotheses[recon_index]
             if len(candidates) < 2:
                 continue
-            truth = gt_meshes[gt_index]
-            points = sample_box(joint_bounds([truth, *candidates]), samples, rng)
-            inside_truth = MeshOccupancy(truth).contains(points)
-            ious = []
-            for candidate in candidates:
-                inside = MeshOccupancy(candidate).contains(points)
-                ious.append((inside & inside_truth).sum() / max(1, (inside | inside_truth).sum()))
-            meshes[recon_index] = candidates[int(np.argmax(ious))]
+            ious = [
+                object_iou(gt_meshes[gt_index], candidate, n_samples=samples, require_closed=False).iou
+                for candidate in candidates
+            ]
+            meshes[recon_index] = candidates[int(np.nanargmax(ious))]
     return Reconstruction(meshes, recon.masks, list(recon.source_index), recon.table_plane)
 
 
