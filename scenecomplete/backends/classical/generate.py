@@ -30,7 +30,7 @@ from pydantic import Field, field_validator
 from scenecomplete.backends.classical.shapes.extrusion import extrusion_occupancy
 from scenecomplete.backends.classical.shapes.freespace import free_space_from_depth
 from scenecomplete.backends.classical.shapes.revolution import revolution_occupancy
-from scenecomplete.backends.classical.shapes.shell import is_thin_walled, shell_occupancy
+from scenecomplete.backends.classical.shapes.shell import is_thin_walled, see_through_fraction, shell_occupancy
 from scenecomplete.backends.classical.shapes.superquadric import superquadric_occupancy
 from scenecomplete.backends.classical.shapes.symmetry import symmetry_occupancy
 from scenecomplete.backends.classical.shapes.thickness import ray_reach
@@ -224,6 +224,7 @@ class ClassicalGenerator:
             if self.config.reach_factor is None
             else ray_reach(frame.depth, frame.intrinsics, masks, request.object_index, factor=self.config.reach_factor),
             neighbour_skin=self._neighbour_skin(frame.depth, others),
+            see_through=see_through_fraction(frame.depth, masks[request.object_index]),
         )
 
     def _neighbour_skin(self, depth: np.ndarray, others: np.ndarray | None) -> np.ndarray | None:

@@ -8,7 +8,7 @@ import trimesh
 
 from scenecomplete.backends.classical.generate import ClassicalGenerateConfig
 from scenecomplete.backends.classical.shapes.freespace import free_space_from_depth
-from scenecomplete.backends.classical.shapes.shell import cavity_fraction
+from scenecomplete.backends.classical.shapes.shell import cavity_fraction, see_through_fraction
 from scenecomplete.backends.classical.shapes.slices import hull_footprint
 from scenecomplete.backends.classical.shapes.superquadric import fit_best_superquadrics
 from scenecomplete.backends.classical.shapes.support import support_frame
@@ -169,6 +169,58 @@ def test_cavity_is_found_in_a_cup_and_not_in_a_box(box_observation):
     shell = generator.generate(given, seed=0).mesh  # auto: a vessel gets a shell
     solid = ClassicalGenerateConfig(families=("superquadric",)).build().generate(given, seed=0).mesh
     assert shell.is_watertight
+    assert volume_iou(shell, truth) > volume_iou(solid, truth) + 0.1
+
+
+def _ring_image(hole_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """A 60 px wide ring at 0.6 m whose 40 px hole shows something at ``hole_depth``."""
+    rows, cols = np.mgrid[:100, :100]
+    radius = np.hypot(rows - 50, cols - 50)
+    ring = (radius <= 30) & (radius > 20)
+    depth = np.full((100, 100), 0.9)
+    depth[radius <= 30] = 0.6
+    depth[radius <= 20] = hole_depth
+    return depth, ring
+
+
+def test_see_through_counts_a_ring_hole_that_shows_what_lies_behind():
+    depth, ring = _ring_image(hole_depth=0.8)
+    assert see_through_fraction(depth, ring) == pytest.approx(400 / 900, abs=0.03)
+    depth[50, 50] = 0.0  # no depth return is nothing seen: still through the hole
+    assert see_through_fraction(depth, ring) == pytest.approx(400 / 900, abs=0.03)
+
+
+def test_see_through_ignores_a_hole_filled_from_the_front_and_a_solid_disc():
+    depth, ring = _ring_image(hole_depth=0.55)  # something lying on top of it
+    assert see_through_fraction(depth, ring) == 0.0
+    depth, ring = _ring_image(hole_depth=0.6)
+    disc = np.hypot(*np.mgrid[-50:50, -50:50]) <= 30
+    assert see_through_fraction(depth, disc) == 0.0
+
+
+def test_a_ring_lying_tilted_gets_a_shell_not_a_disc():
+    # A lid's rim leaning on a block at 25 degrees: the camera sees the table through it, which
+    # no solid-fill family can explain, whatever the tilt does to the height-map tests.
+    ring = trimesh.creation.torus(major_radius=0.09, minor_radius=0.008, major_sections=48, minor_sections=12)
+    ring.apply_transform(trimesh.transformations.rotation_matrix(np.radians(25.0), [1.0, 0.0, 0.0]))
+    ring.apply_translation([0.0, 0.0, -ring.bounds[0, 2]])
+    eye = (0.0, -0.35, 0.5)
+    colour = (180, 40, 160)
+    scene = render([], np.random.default_rng(8), eye=eye, target=TARGET, extra_meshes=[(ring, colour)])
+    bare = render([], np.random.default_rng(8), eye=eye, target=TARGET, noise=False)
+    exact = render([], np.random.default_rng(8), eye=eye, target=TARGET, extra_meshes=[(ring, colour)], noise=False)
+    mask = np.abs(exact.frame.depth - bare.frame.depth) > 0.002
+    ring_scene = type(scene)(frame=scene.frame, masks=mask[None], table_plane=scene.table_plane, objects=[])
+    given = request_for(ring_scene)
+    generator = ClassicalGenerateConfig().build()
+    assert generator.observe(given).see_through > 0.3
+    from tests.backends.classical.test_generate import world_to_camera
+
+    truth = ring.copy().apply_transform(world_to_camera(eye, TARGET))
+    shell = generator.generate(given, seed=0).mesh
+    solid = ClassicalGenerateConfig(families=("superquadric",)).build().generate(given, seed=0).mesh
+    assert shell.is_watertight
+    assert shell.volume < 0.5 * solid.volume
     assert volume_iou(shell, truth) > volume_iou(solid, truth) + 0.1
 
 

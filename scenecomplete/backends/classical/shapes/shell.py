@@ -8,7 +8,10 @@ convex object never shows.
 
 Two more thin-walled shapes are recognisable by their proportions: a plate (wide and very
 flat) and a lid (a wide dome whose rim rests on the table: its silhouette's edge is low, where
-a box's or a bowl's is at its top). Solid, each is many times its true volume.
+a box's or a bowl's is at its top). Solid, each is many times its true volume. A third is
+recognisable in the image: a ring, frame or open lid whose silhouette encloses a large hole
+through which the camera sees what lies behind it (:func:`see_through_fraction`); filled, it
+is a disc where there is a rim — whatever the object's tilt, which defeats the other tests.
 
 The shell family keeps the voxels within a wall thickness of the observed points and of
 their mirror image about the best symmetry plane (which stands in for the hidden outer wall),
@@ -71,6 +74,38 @@ def rim_height_ratio(observation: Observation) -> float:
     return float(np.median(height_map[outline]) / max(observation.top, 1e-6))
 
 
+def see_through_fraction(
+    depth: np.ndarray, mask: np.ndarray, *, behind: float = 0.01, min_hole_pixels: int = 50
+) -> float:
+    """Fraction of a silhouette's filled area that is a hole the camera sees through.
+
+    The holes of the ``(H, W)`` bool visible ``mask`` are the pixels its filled outline adds; a
+    hole pixel is seen through when its ``(H, W)`` depth (metres, 0 or non-finite: nothing
+    seen) is more than ``behind`` metres beyond the plane fitted to the object's own depth in
+    the image (an object lying on top of a box fills a hole in the box's mask from the front,
+    and says nothing about the box being a ring). Holes under ``min_hole_pixels`` in all count
+    as none (a gap between a handle and a body, a speck of the table between two fingers).
+    """
+    mask = np.asarray(mask, dtype=bool)
+    filled = ndimage.binary_fill_holes(mask)
+    hole = filled & ~mask
+    if hole.sum() < min_hole_pixels:
+        return 0.0
+    depth = np.asarray(depth, dtype=np.float64)
+    rows, cols = np.nonzero(mask)
+    own = depth[rows, cols]
+    valid = np.isfinite(own) & (own > 0)
+    if valid.sum() < 10:
+        return 0.0
+    design = np.column_stack([cols[valid], rows[valid], np.ones(valid.sum())])
+    plane, *_ = np.linalg.lstsq(design, own[valid], rcond=None)
+    rows, cols = np.nonzero(hole)
+    seen = depth[rows, cols]
+    expected = np.column_stack([cols, rows, np.ones(len(rows))]) @ plane
+    through = ~(np.isfinite(seen) & (seen > 0)) | (seen > expected + behind)
+    return float(through.sum() / filled.sum())
+
+
 def is_thin_walled(
     observation: Observation,
     *,
@@ -79,10 +114,32 @@ def is_thin_walled(
     flat: float = 0.2,
     dome_width: float = 0.12,
     dome_rim: float = 0.35,
+    see_through: float = 0.3,
 ) -> bool:
     """Whether the object looks like a vessel (cavity fraction above ``cavity``), a plate
-    (wider than ``wide`` metres, top below ``flat`` times its width) or a lid (wider than
-    ``dome_width``, rim height ratio below ``dome_rim``)."""
+    (wider than ``wide`` metres, top below ``flat`` times its width), a lid (wider than
+    ``dome_width``, rim height ratio below ``dome_rim``) or a ring (the camera sees through
+    more than ``see_through`` of its filled silhouette). Remembered in the observation's memo."""
+    key = ("thin_walled", cavity, wide, flat, dome_width, dome_rim, see_through)
+    known = observation.memo.get(key)
+    if known is None:
+        known = observation.memo.setdefault(
+            key, _looks_thin_walled(observation, cavity, wide, flat, dome_width, dome_rim, see_through)
+        )
+    return known
+
+
+def _looks_thin_walled(
+    observation: Observation,
+    cavity: float,
+    wide: float,
+    flat: float,
+    dome_width: float,
+    dome_rim: float,
+    see_through: float,
+) -> bool:
+    if observation.see_through > see_through:
+        return True
     width = float(np.max(np.ptp(observation.points[:, :2], axis=0)))
     if width >= wide and observation.top <= flat * width:
         return True

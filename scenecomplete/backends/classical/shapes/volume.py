@@ -81,6 +81,8 @@ class Observation:
             another amodal mask without recomputing anything else.
         beyond: ``(nx, ny, nz)`` bool or None, voxels farther behind the seen surface than the
             local thickness prior allows (:mod:`.thickness`); the finished shape leaves them out.
+        see_through: fraction of the object's filled silhouette through which the camera sees
+            what lies behind it (:func:`.shell.see_through_fraction`; 0 when not measured).
         memo: results that depend only on the above (a family's fits), shared by every
             observation derived from this one by :meth:`with_amodal` (the seeds of one object).
     """
@@ -95,6 +97,7 @@ class Observation:
     floor: np.ndarray
     voxel_pixels: np.ndarray | None = None
     beyond: np.ndarray | None = None
+    see_through: float = 0.0
     memo: dict = field(default_factory=dict, repr=False)
 
     def with_amodal(self, amodal_mask: np.ndarray) -> Observation:
@@ -161,6 +164,7 @@ def observe(
     other_labels: np.ndarray | None = None,
     ray_reach: np.ndarray | None = None,
     neighbour_skin: np.ndarray | None = None,
+    see_through: float = 0.0,
 ) -> Observation:
     """Build an object's :class:`Observation`.
 
@@ -184,6 +188,8 @@ def observe(
         neighbour_skin: ``(H, W)`` metres behind the seen surface that belong to another
             object (its body right behind its seen surface), 0 where none: no shape may
             occupy them. None: nothing is excluded.
+        see_through: fraction of the object's filled silhouette the camera sees through
+            (kept in the observation for the thin-walled test).
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     points = points[np.all(np.isfinite(points), axis=1)]
@@ -247,6 +253,7 @@ def observe(
         floor=floor,
         voxel_pixels=voxel_pixels.astype(np.int32),
         beyond=beyond,
+        see_through=see_through,
     )
 
 
