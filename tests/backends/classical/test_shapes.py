@@ -172,6 +172,30 @@ def test_cavity_is_found_in_a_cup_and_not_in_a_box(box_observation):
     assert volume_iou(shell, truth) > volume_iou(solid, truth) + 0.1
 
 
+def test_a_leaning_box_keeps_its_thickness_instead_of_growing_through_the_table():
+    # Seen from above, a box leaning at 20 degrees shows one big face; nothing the camera saw
+    # bounds its unseen thickness, except that no part of it lies below the table.
+    box = trimesh.creation.box(extents=(0.16, 0.21, 0.06))
+    box.apply_transform(trimesh.transformations.rotation_matrix(np.radians(20.0), [1.0, 0.0, 0.0]))
+    box.apply_translation([0.0, 0.0, -box.bounds[0, 2]])
+    eye = (0.0, -0.35, 0.5)
+    colour = (40, 160, 60)
+    scene = render([], np.random.default_rng(9), eye=eye, target=TARGET, extra_meshes=[(box, colour)])
+    bare = render([], np.random.default_rng(9), eye=eye, target=TARGET, noise=False)
+    exact = render([], np.random.default_rng(9), eye=eye, target=TARGET, extra_meshes=[(box, colour)], noise=False)
+    mask = np.abs(exact.frame.depth - bare.frame.depth) > 0.002
+    box_scene = type(scene)(frame=scene.frame, masks=mask[None], table_plane=scene.table_plane, objects=[])
+    given = request_for(box_scene)
+    generator = ClassicalGenerateConfig(families=("superquadric",)).build()
+    best = fit_best_superquadrics(generator.observe(given))[0]
+    assert best.mode == "tilted"
+    assert 2 * best.semi_axes.min() < 0.09
+    from tests.backends.classical.test_generate import world_to_camera
+
+    truth = box.copy().apply_transform(world_to_camera(eye, TARGET))
+    assert volume_iou(generator.generate(given, seed=0).mesh, truth) > 0.7
+
+
 def _ring_image(hole_depth: float) -> tuple[np.ndarray, np.ndarray]:
     """A 60 px wide ring at 0.6 m whose 40 px hole shows something at ``hole_depth``."""
     rows, cols = np.mgrid[:100, :100]

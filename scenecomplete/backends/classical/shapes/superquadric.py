@@ -15,6 +15,10 @@ points to the surface, but the facts of a tabletop replace EMS's outlier model a
   prior is worth keeping otherwise).
 - **free space**: surface samples that fall in space the camera saw empty are penalised by how
   deep they are in it, so the hidden side may grow only into the camera's shadow.
+- **table**: surface samples below the table are penalised by how far below it they are
+  (``_TABLE_WEIGHT`` times the free-space weight). Nothing else bounds the hidden thickness of a
+  tilted fit: a box leaning at 16 degrees grew its unseen side down through the table (the
+  camera's shadow), and the table cut then left a box three times too thick.
 
 Shape exponents ``e1`` (profile along the superquadric's own z) and ``e2`` (its cross-section)
 stay in ``[0.1, 1]``: convex shapes from box to ellipsoid.
@@ -38,6 +42,10 @@ _MAX_TILT = np.radians(60.0)
 _TILT_GAIN = 0.8
 """The tilted fit replaces the supported one when its cost is below this fraction of it."""
 _N_ETA, _N_OMEGA = 8, 12
+_TABLE_WEIGHT = 3.0
+"""Penalty per metre of surface below the table, relative to the free-space one (the table is
+certain; the free-space carve has a margin and sensor noise). Dev scenes, generation only: 1x
+gave scene MIoU 0.672, 3x 0.675, 10x 0.675, none 0.661."""
 
 # Columns: the superquadric's own x, y, z axes in (along yaw, across, up) coordinates.
 _LYING_AXES = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
@@ -127,7 +135,10 @@ def _residual_function(observation: Observation, points: np.ndarray, free_weight
         f = _inside_outside(canonical, axes, e1, e2)
         radial = np.sqrt(np.einsum("ij,ij->i", canonical, canonical)) * (1.0 - f ** (-e1 / 2.0))
         surface = surface_samples(axes, e1, e2) @ rotation.T + centre
-        return np.concatenate([radial, weight * observation.free_penetration(surface)])
+        penalties = [radial, weight * observation.free_penetration(surface)]
+        if observation.frame.has_table:
+            penalties.append(_TABLE_WEIGHT * weight * np.maximum(0.0, -surface[:, 2]))
+        return np.concatenate(penalties)
 
     return residuals
 
