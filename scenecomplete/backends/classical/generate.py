@@ -9,10 +9,11 @@ stacked on), keeps the observed surface inside it, and closes it with marching c
 :mod:`scenecomplete.backends.classical.shapes`).
 
 The default order puts the best family first (seed 0, ``auto``: a wall-thickness shell for
-what looks thin-walled — a vessel seen into, a plate, a lid — and the best superquadric for
-everything else), then the most different plausible alternatives: the carved footprint
-extrusion (seed 1), ``auto``'s runner-up (seed 2: the other side of its decision, or the next
-superquadric orientation), mirror symmetry, revolution and the visual hull.
+what looks thin-walled — a vessel seen into, a plate, a lid, a rim the camera sees through —
+and the best superquadric for everything else), then the most different plausible
+alternatives: the carved footprint extrusion (seed 1), ``auto``'s runner-up (seed 2: the other
+side of its decision, or the next superquadric orientation), mirror symmetry, revolution and the
+visual hull.
 """
 
 from __future__ import annotations
