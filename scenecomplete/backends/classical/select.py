@@ -19,10 +19,7 @@ Evidence per hypothesis (each a number in ``[0, 1]``; the score is their weighte
   amodal mask" is judged by visibility instead.
 - ``below_table`` (penalty): share of the volume below the table plane.
 - ``penetration`` (penalty, couples objects): for each other object's chosen hypothesis, the
-  intersection volume (inside tests of grid points) over the smaller of the two objects'
-  typical volumes (the median over each object's hypotheses). The scale is the object's, not
-  the hypothesis's: over the hypothesis's own volume, a thin shell touching a neighbour paid
-  more than a solid that overlapped it by more, only for being small.
+  intersection volume over the smaller of the two volumes (inside tests of grid points).
 - ``floating`` (penalty, couples objects): the gap between the mesh's bottom and its nearest
   support (the table, or another object's chosen hypothesis), past ``support_tolerance``, in
   units of ``support_gap_scale``, capped at 1.
@@ -128,9 +125,7 @@ class ClassicalSelectConfig(BackendConfig):
         default=3.0, ge=0.0, description="Penalty per unit share of volume below the table."
     )
     penetration_weight: float = Field(
-        default=3.0,
-        ge=0.0,
-        description="Penalty per unit of pairwise intersection over the smaller typical object volume, per pair.",
+        default=3.0, ge=0.0, description="Penalty per unit of pairwise intersection over the smaller volume, per pair."
     )
     floating_weight: float = Field(default=1.0, ge=0.0, description="Penalty per unit of the floating term.")
     registration_weight: float = Field(
@@ -440,13 +435,9 @@ class _Pairs:
         self.config = config
         self._penetration: dict[tuple[int, int, int, int], float] = {}
         self._gap: dict[tuple[int, int, int, int], float] = {}
-        self._typical_volume = {
-            i: float(np.median([h.volume for h in options])) if options else 0.0 for i, options in hypotheses.items()
-        }
 
     def penetration(self, i: int, h: int, j: int, g: int) -> float:
-        """Intersection volume of two hypotheses over the smaller typical volume of the two
-        objects, in ``[0, 1]``."""
+        """Intersection volume of two hypotheses over the smaller volume, in ``[0, 1]``."""
         key = (i, h, j, g) if i < j else (j, g, i, h)
         if key not in self._penetration:
             a, b = self.hypotheses[key[0]][key[1]], self.hypotheses[key[2]][key[3]]
@@ -454,8 +445,7 @@ class _Pairs:
             if _boxes_overlap(a.bounds, b.bounds, 0.0) and len(a.inside) and len(b.inside):
                 a_in_b = b.raycaster.occupancy(a.inside, votes=self.config.occupancy_votes).sum() * a.cell_volume
                 b_in_a = a.raycaster.occupancy(b.inside, votes=self.config.occupancy_votes).sum() * b.cell_volume
-                scale = min(self._typical_volume[key[0]], self._typical_volume[key[2]])
-                value = float(min(1.0, 0.5 * (a_in_b + b_in_a) / max(scale, 1e-12)))
+                value = float(min(1.0, 0.5 * (a_in_b + b_in_a) / min(a.volume, b.volume)))
             self._penetration[key] = value
         return self._penetration[key]
 

@@ -206,24 +206,6 @@ def test_joint_choice_resolves_interpenetrating_best_unaries(occluded_pair) -> N
     assert terms[(0, 1)]["penetration"] < 0.01
 
 
-def test_penetration_is_the_overlap_over_the_objects_size_not_the_hypothesis_size() -> None:
-    # A thin panel in front of a box, touching it by 2 mm; its solid alternative overlaps the
-    # box by twice that. Over each hypothesis's own volume the thin one would pay more (2 of its
-    # 10 mm against 4 of 40); over the object's typical volume it pays for what it overlaps.
-    rear = box((0.10, 0.10, 0.10))
-    panel = box((0.10, 0.01, 0.08), y=-0.053)
-    solid = box((0.10, 0.04, 0.08), y=-0.066)
-    scene = Tabletop([panel, rear], look_at([0.0, -0.45, 0.5], [0.0, 0.0, 0.0]))
-    selection = select_scene(
-        scene.context,
-        [scene.candidate(0, 0, panel), scene.candidate(0, 1, solid), scene.candidate(1, 0, rear)],
-        EVIDENCE_ONLY,
-    )
-    thin, thick = selection.terms[(0, 0)]["penetration"], selection.terms[(0, 1)]["penetration"]
-    assert 0.0 < thin < thick
-    assert thick == pytest.approx(2 * thin, rel=0.3)
-
-
 def test_iterated_conditional_modes_agrees_with_exhaustive_search(occluded_pair) -> None:
     scene, candidates = occluded_pair
     exhaustive = select_scene(scene.context, candidates, EVIDENCE_ONLY)
