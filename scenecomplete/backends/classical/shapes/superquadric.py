@@ -45,7 +45,8 @@ _N_ETA, _N_OMEGA = 8, 12
 _TABLE_WEIGHT = 3.0
 """Penalty per metre of surface below the table, relative to the free-space one (the table is
 certain; the free-space carve has a margin and sensor noise). Dev scenes, generation only: 1x
-gave scene MIoU 0.672, 3x 0.675, 10x 0.675, none 0.661."""
+gave scene MIoU 0.672, 3x 0.675, 10x 0.675, none 0.661 (the fits are noisy at +-0.005: this
+implementation of 3x measured 0.670)."""
 
 # Columns: the superquadric's own x, y, z axes in (along yaw, across, up) coordinates.
 _LYING_AXES = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
