@@ -16,10 +16,30 @@ from scenecomplete.backends.classical.shapes.symmetry import mirror, score_plane
 from scenecomplete.backends.classical.shapes.volume import VoxelGrid, finish_occupancy, occupancy_to_mesh
 from scenecomplete.model import CameraIntrinsics
 from tests.backends.classical.tabletop_scenes import Primitive, render
-from tests.backends.classical.test_generate import EYE_45, TARGET, request_for, truth_in_camera, volume_iou
+from tests.backends.classical.test_generate import (
+    EYE_45,
+    TARGET,
+    request_for,
+    truth_in_camera,
+    volume_iou,
+    world_to_camera,
+)
 
 CAMERA = CameraIntrinsics(fx=100.0, fy=100.0, cx=31.5, cy=23.5, width=64, height=48)
 BOX = Primitive("box", (0.08, 0.05, 0.06), (0.0, 0.0), (200, 30, 30), "red", yaw_deg=30.0)
+
+
+def lone_mesh(mesh: trimesh.Trimesh, colour, eye, seed: int):
+    """The generation request for one world-frame mesh alone on the table, seen from ``eye``
+    (its mask: where it changes the noise-free depth), and the mesh in the camera frame."""
+    scene = render([], np.random.default_rng(seed), eye=eye, target=TARGET, extra_meshes=[(mesh, colour)])
+    bare = render([], np.random.default_rng(seed), eye=eye, target=TARGET, noise=False)
+    exact = render(
+        [], np.random.default_rng(seed), eye=eye, target=TARGET, extra_meshes=[(mesh, colour)], noise=False
+    )
+    mask = np.abs(exact.frame.depth - bare.frame.depth) > 0.002
+    alone = type(scene)(frame=scene.frame, masks=mask[None], table_plane=scene.table_plane, objects=[])
+    return request_for(alone), mesh.copy().apply_transform(world_to_camera(eye, TARGET))
 
 
 @pytest.fixture(scope="module")
@@ -152,20 +172,9 @@ def test_cavity_is_found_in_a_cup_and_not_in_a_box(box_observation):
     inner.apply_translation([0, 0, 0.006])
     cup = trimesh.boolean.difference([outer, inner], engine="manifold")
     cup.apply_translation([0, 0, 0.045])
-    eye = (0.0, -0.3, 0.52)  # 60 degrees: looking into the cup
-    scene = render([], np.random.default_rng(6), eye=eye, target=TARGET, extra_meshes=[(cup, (40, 160, 60))])
-    bare = render([], np.random.default_rng(6), eye=eye, target=TARGET, noise=False)
-    exact = render(
-        [], np.random.default_rng(6), eye=eye, target=TARGET, extra_meshes=[(cup, (40, 160, 60))], noise=False
-    )
-    mask = np.abs(exact.frame.depth - bare.frame.depth) > 0.002
-    cup_scene = type(scene)(frame=scene.frame, masks=mask[None], table_plane=scene.table_plane, objects=[])
-    given = request_for(cup_scene)
+    given, truth = lone_mesh(cup, (40, 160, 60), eye=(0.0, -0.3, 0.52), seed=6)  # 60 degrees: looking into it
     generator = ClassicalGenerateConfig().build()
     assert cavity_fraction(generator.observe(given)) > 0.09
-    from tests.backends.classical.test_generate import world_to_camera
-
-    truth = cup.copy().apply_transform(world_to_camera(eye, TARGET))
     shell = generator.generate(given, seed=0).mesh  # auto: a vessel gets a shell
     solid = ClassicalGenerateConfig(families=("superquadric",)).build().generate(given, seed=0).mesh
     assert shell.is_watertight
@@ -178,21 +187,11 @@ def test_a_leaning_box_keeps_its_thickness_instead_of_growing_through_the_table(
     box = trimesh.creation.box(extents=(0.16, 0.21, 0.06))
     box.apply_transform(trimesh.transformations.rotation_matrix(np.radians(20.0), [1.0, 0.0, 0.0]))
     box.apply_translation([0.0, 0.0, -box.bounds[0, 2]])
-    eye = (0.0, -0.35, 0.5)
-    colour = (40, 160, 60)
-    scene = render([], np.random.default_rng(9), eye=eye, target=TARGET, extra_meshes=[(box, colour)])
-    bare = render([], np.random.default_rng(9), eye=eye, target=TARGET, noise=False)
-    exact = render([], np.random.default_rng(9), eye=eye, target=TARGET, extra_meshes=[(box, colour)], noise=False)
-    mask = np.abs(exact.frame.depth - bare.frame.depth) > 0.002
-    box_scene = type(scene)(frame=scene.frame, masks=mask[None], table_plane=scene.table_plane, objects=[])
-    given = request_for(box_scene)
+    given, truth = lone_mesh(box, (40, 160, 60), eye=(0.0, -0.35, 0.5), seed=9)
     generator = ClassicalGenerateConfig(families=("superquadric",)).build()
     best = fit_best_superquadrics(generator.observe(given))[0]
     assert best.mode == "tilted"
     assert 2 * best.semi_axes.min() < 0.09
-    from tests.backends.classical.test_generate import world_to_camera
-
-    truth = box.copy().apply_transform(world_to_camera(eye, TARGET))
     assert volume_iou(generator.generate(given, seed=0).mesh, truth) > 0.7
 
 
@@ -228,19 +227,9 @@ def test_a_ring_lying_tilted_gets_a_shell_not_a_disc():
     ring = trimesh.creation.torus(major_radius=0.09, minor_radius=0.008, major_sections=48, minor_sections=12)
     ring.apply_transform(trimesh.transformations.rotation_matrix(np.radians(25.0), [1.0, 0.0, 0.0]))
     ring.apply_translation([0.0, 0.0, -ring.bounds[0, 2]])
-    eye = (0.0, -0.35, 0.5)
-    colour = (180, 40, 160)
-    scene = render([], np.random.default_rng(8), eye=eye, target=TARGET, extra_meshes=[(ring, colour)])
-    bare = render([], np.random.default_rng(8), eye=eye, target=TARGET, noise=False)
-    exact = render([], np.random.default_rng(8), eye=eye, target=TARGET, extra_meshes=[(ring, colour)], noise=False)
-    mask = np.abs(exact.frame.depth - bare.frame.depth) > 0.002
-    ring_scene = type(scene)(frame=scene.frame, masks=mask[None], table_plane=scene.table_plane, objects=[])
-    given = request_for(ring_scene)
+    given, truth = lone_mesh(ring, (180, 40, 160), eye=(0.0, -0.35, 0.5), seed=8)
     generator = ClassicalGenerateConfig().build()
     assert generator.observe(given).see_through > 0.3
-    from tests.backends.classical.test_generate import world_to_camera
-
-    truth = ring.copy().apply_transform(world_to_camera(eye, TARGET))
     shell = generator.generate(given, seed=0).mesh
     solid = ClassicalGenerateConfig(families=("superquadric",)).build().generate(given, seed=0).mesh
     assert shell.is_watertight
