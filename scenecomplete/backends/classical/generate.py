@@ -31,7 +31,12 @@ from pydantic import Field, field_validator
 from scenecomplete.backends.classical.shapes.extrusion import extrusion_occupancy
 from scenecomplete.backends.classical.shapes.freespace import free_space_from_depth
 from scenecomplete.backends.classical.shapes.revolution import revolution_occupancy
-from scenecomplete.backends.classical.shapes.shell import is_thin_walled, see_through_fraction, shell_occupancy
+from scenecomplete.backends.classical.shapes.shell import (
+    is_thin_walled,
+    see_through_fraction,
+    seen_into_fraction,
+    shell_occupancy,
+)
 from scenecomplete.backends.classical.shapes.superquadric import superquadric_occupancy
 from scenecomplete.backends.classical.shapes.symmetry import symmetry_occupancy
 from scenecomplete.backends.classical.shapes.thickness import ray_reach
@@ -91,7 +96,7 @@ class ClassicalGenerateConfig(BackendConfig):
 
     stage: ClassVar[str] = "generate"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "1"
+    version: ClassVar[str] = "2"
 
     families: tuple[str, ...] = Field(
         default=("auto", "extrusion", "runner_up", "symmetry", "revolution", "visual_hull"),
@@ -102,6 +107,13 @@ class ClassicalGenerateConfig(BackendConfig):
     )
     cells_across: int = Field(
         default=30, ge=8, le=128, description="Voxels across the object's largest observed dimension."
+    )
+    thin_walled_cells_across: int = Field(
+        default=45,
+        ge=8,
+        le=128,
+        description="Voxels across an object that looks thin-walled: its wall is a few millimetres, and on the "
+        "default grid (5 mm voxels for a bowl) the shell comes out three times too thick.",
     )
     min_voxel: float = Field(default=0.0025, gt=0, description="Smallest voxel edge, metres.")
     max_voxel: float = Field(default=0.008, gt=0, description="Largest voxel edge, metres.")
@@ -188,6 +200,19 @@ class ClassicalGenerator:
         return observation
 
     def _observe(self, request: GenerationInput) -> Observation:
+        coarse = self._observe_at(request, self.config.cells_across)
+        fine_cells = self.config.thin_walled_cells_across
+        if fine_cells <= self.config.cells_across or coarse.grid.voxel <= self.config.min_voxel or not is_thin_walled(
+            coarse
+        ):
+            return coarse
+        fine = self._observe_at(request, fine_cells)
+        # The decision stands as taken on the coarse grid (the height-map tests are grid-based,
+        # and the finer grid must not turn the object back into a solid).
+        fine.memo.update(coarse.memo)
+        return fine
+
+    def _observe_at(self, request: GenerationInput, cells_across: int) -> Observation:
         frame = request.context.frame
         masks = np.asarray(request.context.masks, dtype=bool)
         free_space = free_space_from_depth(
@@ -216,7 +241,7 @@ class ClassicalGenerator:
             request.context.table_plane,
             free_space,
             request.amodal.mask,
-            cells_across=self.config.cells_across,
+            cells_across=cells_across,
             voxel_range=(self.config.min_voxel, self.config.max_voxel),
             back_extent=self.config.back_extent,
             other_points=other_points,
@@ -226,6 +251,7 @@ class ClassicalGenerator:
             else ray_reach(frame.depth, frame.intrinsics, masks, request.object_index, factor=self.config.reach_factor),
             neighbour_skin=self._neighbour_skin(frame.depth, others),
             see_through=see_through_fraction(frame.depth, masks[request.object_index]),
+            seen_into=seen_into_fraction(frame.depth, frame.intrinsics, masks[request.object_index]),
         )
 
     def _neighbour_skin(self, depth: np.ndarray, others: np.ndarray | None) -> np.ndarray | None:

@@ -8,7 +8,12 @@ import trimesh
 
 from scenecomplete.backends.classical.generate import ClassicalGenerateConfig
 from scenecomplete.backends.classical.shapes.freespace import free_space_from_depth
-from scenecomplete.backends.classical.shapes.shell import cavity_fraction, see_through_fraction
+from scenecomplete.backends.classical.shapes.shell import (
+    cavity_fraction,
+    is_thin_walled,
+    see_through_fraction,
+    seen_into_fraction,
+)
 from scenecomplete.backends.classical.shapes.slices import hull_footprint
 from scenecomplete.backends.classical.shapes.superquadric import fit_best_superquadrics
 from scenecomplete.backends.classical.shapes.support import support_frame
@@ -235,6 +240,48 @@ def test_a_ring_lying_tilted_gets_a_shell_not_a_disc():
     assert shell.is_watertight
     assert shell.volume < 0.5 * solid.volume
     assert volume_iou(shell, truth) > volume_iou(solid, truth) + 0.1
+
+
+def _disc_image(relief: float, tilt: float = 0.0) -> tuple[np.ndarray, np.ndarray, CameraIntrinsics]:
+    """A 60 px disc at 0.6 m whose centre lies ``relief`` metres farther than its edge (negative:
+    nearer), on a plane whose depth grows by ``tilt`` metres per pixel to the right."""
+    camera = CameraIntrinsics(fx=200.0, fy=200.0, cx=49.5, cy=49.5, width=100, height=100)
+    rows, cols = np.mgrid[:100, :100]
+    r2 = ((rows - 50) ** 2 + (cols - 50) ** 2) / 30.0**2
+    disc = r2 <= 1.0
+    depth = np.full((100, 100), 0.9)
+    depth[disc] = 0.6 + tilt * (cols[disc] - 50) + relief * (1.0 - r2[disc])
+    return depth, disc, camera
+
+
+def test_seen_into_counts_the_inside_of_a_dish_not_a_dome_or_a_face():
+    depth, disc, camera = _disc_image(relief=0.04)  # a dish seen into: its middle is 4 cm deep
+    assert seen_into_fraction(depth, camera, disc) > 0.3  # is_thin_walled's threshold
+    depth, disc, camera = _disc_image(relief=-0.04)  # a dome: its middle bulges towards the camera
+    assert seen_into_fraction(depth, camera, disc) == 0.0
+    depth, disc, camera = _disc_image(relief=0.0, tilt=0.001)  # a flat face, steeply inclined
+    assert seen_into_fraction(depth, camera, disc) == 0.0
+
+
+def test_a_vessel_tilted_towards_the_camera_gets_a_shell():
+    # Tilted by 50 degrees, a bowl's low side is no rim around the height map, so the cavity
+    # test misses it; the camera still sees into it, behind the plane of its silhouette's edge.
+    outer = trimesh.creation.cylinder(radius=0.06, height=0.05, sections=48)
+    inner = trimesh.creation.cylinder(radius=0.055, height=0.05, sections=48)
+    inner.apply_translation([0, 0, 0.005])
+    bowl = trimesh.boolean.difference([outer, inner], engine="manifold")
+    bowl.apply_transform(trimesh.transformations.rotation_matrix(np.radians(50.0), [1.0, 0.0, 0.0]))
+    bowl.apply_translation([0.0, 0.0, -bowl.bounds[0, 2]])
+    given, truth = lone_mesh(bowl, (40, 160, 60), eye=(0.0, -0.35, 0.5), seed=7)
+    generator = ClassicalGenerateConfig().build()
+    observation = generator.observe(given)
+    assert observation.seen_into > 0.5
+    assert not is_thin_walled(observation, seen_into=1.0)  # no other test would call it a vessel
+    assert observation.grid.voxel < 0.003  # thin-walled: observed on the finer grid
+    shell = generator.generate(given, seed=0).mesh
+    solid = ClassicalGenerateConfig(families=("superquadric",)).build().generate(given, seed=0).mesh
+    assert shell.is_watertight
+    assert volume_iou(shell, truth) > volume_iou(solid, truth) + 0.08
 
 
 def test_auto_family_matches_truth_better_than_the_hull_on_a_box(box_observation):

@@ -4,7 +4,9 @@ A bowl, a mug or a cup is mostly air: a single view sees into its cavity, and fi
 shape solid (as every other family does below the observed inner surface) overestimates its
 volume several times. The cavity is recognisable in the cloud: seen from above, part of the
 object's surface lies well below a rim that surrounds it on (nearly) every side, which a solid
-convex object never shows.
+convex object never shows. A vessel tilted towards the camera defeats that height-map test (its
+low side is no rim), but not the view's own version of it (:func:`seen_into_fraction`): the
+inside lies behind the plane of the silhouette's edge, where a convex solid bulges in front.
 
 Two more thin-walled shapes are recognisable by their proportions: a plate (wide and very
 flat) and a lid (a wide dome whose rim rests on the table: its silhouette's edge is low, where
@@ -25,6 +27,8 @@ from scipy import ndimage
 
 from scenecomplete.backends.classical.shapes.symmetry import symmetric_points
 from scenecomplete.backends.classical.shapes.volume import Observation
+from scenecomplete.geometry.camera import backproject
+from scenecomplete.model import CameraIntrinsics
 
 
 def cavity_fraction(observation: Observation, *, min_depth: float = 0.015, reach: float = 0.6) -> float:
@@ -106,6 +110,40 @@ def see_through_fraction(
     return float(through.sum() / filled.sum())
 
 
+def seen_into_fraction(
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    mask: np.ndarray,
+    *,
+    min_depth: float = 0.01,
+    relative_depth: float = 0.1,
+) -> float:
+    """Fraction of a silhouette's interior that lies well behind the plane of its edge.
+
+    The camera sees into a vessel whatever its tilt: the inside of a bowl leaning towards the
+    camera lies behind the rim that outlines it. A solid convex object shows the opposite, its
+    visible surface bulges towards the camera from the limb that outlines it, and a flat face
+    lies in the plane of its edges. The edge is the mask's outer two pixels, lifted to 3D with
+    the ``(H, W)`` depth (metres, 0 or non-finite: nothing seen) and fitted by a plane (total
+    least squares); the interior is the mask eroded by three pixels. An interior point counts when it
+    lies more than ``max(min_depth, relative_depth * edge size)`` behind that plane.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    cross = np.ones((3, 3), bool)
+    edge = mask & ~ndimage.binary_erosion(mask, cross, iterations=2)
+    interior = ndimage.binary_erosion(mask, cross, iterations=3)
+    rim, inside = backproject(depth, intrinsics, edge), backproject(depth, intrinsics, interior)
+    if len(rim) < 20 or len(inside) < 20:
+        return 0.0
+    centre = np.median(rim, axis=0)
+    normal = np.linalg.svd(rim - centre, full_matrices=False)[2][2]
+    if normal @ centre > 0:  # towards the camera, which sits at the origin
+        normal = -normal
+    size = float(np.linalg.norm(np.ptp(rim, axis=0)))
+    behind = (inside - centre) @ normal < -max(min_depth, relative_depth * size)
+    return float(behind.mean())
+
+
 def is_thin_walled(
     observation: Observation,
     *,
@@ -115,16 +153,21 @@ def is_thin_walled(
     dome_width: float = 0.12,
     dome_rim: float = 0.35,
     see_through: float = 0.3,
+    seen_into: float = 0.3,
 ) -> bool:
     """Whether the object looks like a vessel (cavity fraction above ``cavity``), a plate
     (wider than ``wide`` metres, top below ``flat`` times its width), a lid (wider than
-    ``dome_width``, rim height ratio below ``dome_rim``) or a ring (the camera sees through
-    more than ``see_through`` of its filled silhouette). Remembered in the observation's memo."""
-    key = ("thin_walled", cavity, wide, flat, dome_width, dome_rim, see_through)
+    ``dome_width``, rim height ratio below ``dome_rim``), a ring (the camera sees through
+    more than ``see_through`` of its filled silhouette) or a vessel seen into at any tilt (more
+    than ``seen_into`` of its visible interior behind its edge's plane). Remembered in the
+    observation's memo."""
+    key = ("thin_walled", cavity, wide, flat, dome_width, dome_rim, see_through, seen_into)
     known = observation.memo.get(key)
     if known is None:
         known = observation.memo.setdefault(
-            key, _looks_thin_walled(observation, cavity, wide, flat, dome_width, dome_rim, see_through)
+            key, _looks_thin_walled(
+                observation, cavity, wide, flat, dome_width, dome_rim, see_through, seen_into
+            )
         )
     return known
 
@@ -137,8 +180,9 @@ def _looks_thin_walled(
     dome_width: float,
     dome_rim: float,
     see_through: float,
+    seen_into: float,
 ) -> bool:
-    if observation.see_through > see_through:
+    if observation.see_through > see_through or observation.seen_into > seen_into:
         return True
     width = float(np.max(np.ptp(observation.points[:, :2], axis=0)))
     if width >= wide and observation.top <= flat * width:
@@ -157,3 +201,4 @@ def shell_occupancy(observation: Observation, *, thickness: float = 0.005) -> np
     surface[tuple(idx[inside].T)] = True
     distance = ndimage.distance_transform_edt(~surface) * grid.voxel
     return distance <= max(thickness, 0.75 * grid.voxel)
+

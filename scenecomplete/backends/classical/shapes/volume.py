@@ -83,6 +83,8 @@ class Observation:
             local thickness prior allows (:mod:`.thickness`); the finished shape leaves them out.
         see_through: fraction of the object's filled silhouette through which the camera sees
             what lies behind it (:func:`.shell.see_through_fraction`; 0 when not measured).
+        seen_into: fraction of the object's visible interior lying well behind the plane of its
+            silhouette's edge (:func:`.shell.seen_into_fraction`; 0 when not measured).
         memo: results that depend only on the above (a family's fits), shared by every
             observation derived from this one by :meth:`with_amodal` (the seeds of one object).
     """
@@ -98,6 +100,7 @@ class Observation:
     voxel_pixels: np.ndarray | None = None
     beyond: np.ndarray | None = None
     see_through: float = 0.0
+    seen_into: float = 0.0
     memo: dict = field(default_factory=dict, repr=False)
 
     def with_amodal(self, amodal_mask: np.ndarray) -> Observation:
@@ -165,6 +168,7 @@ def observe(
     ray_reach: np.ndarray | None = None,
     neighbour_skin: np.ndarray | None = None,
     see_through: float = 0.0,
+    seen_into: float = 0.0,
 ) -> Observation:
     """Build an object's :class:`Observation`.
 
@@ -190,6 +194,7 @@ def observe(
             occupy them. None: nothing is excluded.
         see_through: fraction of the object's filled silhouette the camera sees through
             (kept in the observation for the thin-walled test).
+        seen_into: fraction of the visible interior behind the silhouette edge's plane (ditto).
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     points = points[np.all(np.isfinite(points), axis=1)]
@@ -254,6 +259,7 @@ def observe(
         voxel_pixels=voxel_pixels.astype(np.int32),
         beyond=beyond,
         see_through=see_through,
+        seen_into=seen_into,
     )
 
 
