@@ -112,8 +112,8 @@ class ClassicalGenerateConfig(BackendConfig):
         default=45,
         ge=8,
         le=128,
-        description="Voxels across an object that looks thin-walled: its wall is a few millimetres, and on the "
-        "default grid (5 mm voxels for a bowl) the shell comes out three times too thick.",
+        description="Voxels across an object that looks thin-walled: a shell is two or three voxels thick, and the "
+        "default grid's voxels (5 mm for a bowl) make it several times thicker than a wall of a few millimetres.",
     )
     min_voxel: float = Field(default=0.0025, gt=0, description="Smallest voxel edge, metres.")
     max_voxel: float = Field(default=0.008, gt=0, description="Largest voxel edge, metres.")
