@@ -201,12 +201,10 @@ class ClassicalGenerator:
 
     def _observe(self, request: GenerationInput) -> Observation:
         coarse = self._observe_at(request, self.config.cells_across)
-        fine_cells = self.config.thin_walled_cells_across
-        if fine_cells <= self.config.cells_across or coarse.grid.voxel <= self.config.min_voxel or not is_thin_walled(
-            coarse
-        ):
+        finer = self.config.thin_walled_cells_across > self.config.cells_across
+        if not finer or coarse.grid.voxel <= self.config.min_voxel or not is_thin_walled(coarse):
             return coarse
-        fine = self._observe_at(request, fine_cells)
+        fine = self._observe_at(request, self.config.thin_walled_cells_across)
         # The decision stands as taken on the coarse grid (the height-map tests are grid-based,
         # and the finer grid must not turn the object back into a solid).
         fine.memo.update(coarse.memo)

@@ -125,8 +125,8 @@ def seen_into_fraction(
     visible surface bulges towards the camera from the limb that outlines it, and a flat face
     lies in the plane of its edges. The edge is the mask's outer two pixels, lifted to 3D with
     the ``(H, W)`` depth (metres, 0 or non-finite: nothing seen) and fitted by a plane (total
-    least squares); the interior is the mask eroded by three pixels. An interior point counts when it
-    lies more than ``max(min_depth, relative_depth * edge size)`` behind that plane.
+    least squares); the interior is the mask eroded by three pixels. An interior point counts
+    when it lies more than ``max(min_depth, relative_depth * edge size)`` behind that plane.
     """
     mask = np.asarray(mask, dtype=bool)
     cross = np.ones((3, 3), bool)
@@ -164,11 +164,8 @@ def is_thin_walled(
     key = ("thin_walled", cavity, wide, flat, dome_width, dome_rim, see_through, seen_into)
     known = observation.memo.get(key)
     if known is None:
-        known = observation.memo.setdefault(
-            key, _looks_thin_walled(
-                observation, cavity, wide, flat, dome_width, dome_rim, see_through, seen_into
-            )
-        )
+        verdict = _looks_thin_walled(observation, cavity, wide, flat, dome_width, dome_rim, see_through, seen_into)
+        known = observation.memo.setdefault(key, verdict)
     return known
 
 
@@ -201,4 +198,3 @@ def shell_occupancy(observation: Observation, *, thickness: float = 0.005) -> np
     surface[tuple(idx[inside].T)] = True
     distance = ndimage.distance_transform_edt(~surface) * grid.voxel
     return distance <= max(thickness, 0.75 * grid.voxel)
-

@@ -22,7 +22,6 @@ from skimage.measure import marching_cubes
 from scenecomplete.backends.classical.shapes.freespace import FreeSpace
 from scenecomplete.backends.classical.shapes.support import SupportFrame, support_frame
 from scenecomplete.backends.classical.shapes.thickness import beyond_reach
-from scenecomplete.model import CameraIntrinsics
 
 
 @dataclass(frozen=True, eq=False)
