@@ -200,17 +200,32 @@ class ClassicalGenerator:
         return observation
 
     def _observe(self, request: GenerationInput) -> Observation:
-        coarse = self._observe_at(request, self.config.cells_across)
+        evidence = self._frame_evidence(request)
+
+        def at(cells_across: int) -> Observation:
+            return observe(
+                request.points,
+                request.context.table_plane,
+                amodal_mask=request.amodal.mask,
+                cells_across=cells_across,
+                voxel_range=(self.config.min_voxel, self.config.max_voxel),
+                back_extent=self.config.back_extent,
+                **evidence,
+            )
+
+        coarse = at(self.config.cells_across)
         finer = self.config.thin_walled_cells_across > self.config.cells_across
         if not finer or coarse.grid.voxel <= self.config.min_voxel or not is_thin_walled(coarse):
             return coarse
-        fine = self._observe_at(request, self.config.thin_walled_cells_across)
+        fine = at(self.config.thin_walled_cells_across)
         # The decision stands as taken on the coarse grid (the height-map tests are grid-based,
         # and the finer grid must not turn the object back into a solid).
         fine.memo.update(coarse.memo)
         return fine
 
-    def _observe_at(self, request: GenerationInput, cells_across: int) -> Observation:
+    def _frame_evidence(self, request: GenerationInput) -> dict:
+        """What the frame says about the object, whatever its voxel grid: :func:`observe`'s
+        free space, neighbours, thickness prior and silhouette tests."""
         frame = request.context.frame
         masks = np.asarray(request.context.masks, dtype=bool)
         free_space = free_space_from_depth(
@@ -234,23 +249,17 @@ class ClassicalGenerator:
             if len(other_points) > _MAX_OTHER_POINTS:
                 pick = np.random.default_rng(0).choice(len(other_points), _MAX_OTHER_POINTS, replace=False)
                 other_points, other_labels = other_points[pick], other_labels[pick]
-        return observe(
-            request.points,
-            request.context.table_plane,
-            free_space,
-            request.amodal.mask,
-            cells_across=cells_across,
-            voxel_range=(self.config.min_voxel, self.config.max_voxel),
-            back_extent=self.config.back_extent,
-            other_points=other_points,
-            other_labels=other_labels,
-            ray_reach=None
+        return {
+            "free_space": free_space,
+            "other_points": other_points,
+            "other_labels": other_labels,
+            "ray_reach": None
             if self.config.reach_factor is None
             else ray_reach(frame.depth, frame.intrinsics, masks, request.object_index, factor=self.config.reach_factor),
-            neighbour_skin=self._neighbour_skin(frame.depth, others),
-            see_through=see_through_fraction(frame.depth, masks[request.object_index]),
-            seen_into=seen_into_fraction(frame.depth, frame.intrinsics, masks[request.object_index]),
-        )
+            "neighbour_skin": self._neighbour_skin(frame.depth, others),
+            "see_through": see_through_fraction(frame.depth, masks[request.object_index]),
+            "seen_into": seen_into_fraction(frame.depth, frame.intrinsics, masks[request.object_index]),
+        }
 
     def _neighbour_skin(self, depth: np.ndarray, others: np.ndarray | None) -> np.ndarray | None:
         if others is None or self.config.neighbour_skin <= 0:
