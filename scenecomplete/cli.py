@@ -131,7 +131,7 @@ def run(
 @app.command()
 def benchmark(
     out: Annotated[str, typer.Option("--out", help="Folder for the report, JSON and plots.")] = "benchmark-results",
-    dataset: Annotated[Optional[str], typer.Option(help="A BOP or GraspNet-1B root; default: the 20 generated scenes.")] = None,
+    dataset: Annotated[Optional[str], typer.Option(help="A BOP or GraspNet-1B root, or upstream-layout real frames; default: the 20 generated scenes.")] = None,
     method: Annotated[Optional[list[str]], typer.Option(help="partial, partial_hull, hull_extrude, oracle, pipeline (repeatable).")] = None,
     profile: Annotated[str, typer.Option(help="Profile of the pipeline method.")] = "classical",
     seeds: Annotated[int, typer.Option(help="Hypotheses per object for the pipeline method.")] = 4,
@@ -145,6 +145,11 @@ def benchmark(
     Writes OUT/report.md (the paper's table and the ratios to PartialDecomp), summary.json,
     scenes/*.json, plots and previews/. The generated sets are built once under the user cache;
     tune on ``--split dev`` and report ``--split test``.
+
+    A --dataset in the upstream layout (real frames, no ground-truth meshes) runs the real-data
+    benchmark instead: the pipeline only, scored against each frame's own depth (pieces against
+    counted objects, coverage, free-space violation, oversize and far pieces, masks where gt/
+    has them), with OUT/contact/<id>.png and OUT/contact_sheet.png; see docs/realdata.md.
     """
     from pathlib import Path
 
@@ -152,11 +157,21 @@ def benchmark(
 
     from scenecomplete.benchmark.run import run_benchmark
 
-    methods = method or ["partial", "partial_hull", "hull_extrude", "oracle", "pipeline"]
     from scenecomplete.benchmark.run import SPLITS
 
     if split not in SPLITS:
         raise typer.BadParameter(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+    try:
+        if dataset is not None and _is_real(dataset):
+            if method and set(method) != {"pipeline"}:
+                raise typer.BadParameter(
+                    f"{dataset} has no ground-truth meshes: only --method pipeline can be scored there, got {', '.join(method)}"
+                )
+            _benchmark_real(Path(out), dataset, profile, seeds, limit, workers, _parse_overrides(set_ or []))
+            return
+    except SceneCompleteError as error:
+        _fail(error)
+    methods = method or ["partial", "partial_hull", "hull_extrude", "oracle", "pipeline"]
     try:
         with Progress(console=console) as progress:
             bar = progress.add_task("benchmark", total=limit)
@@ -175,6 +190,40 @@ def benchmark(
     for name, row in summary["methods"].items():
         out_table.add_row(name, f"{row['miou']:.3f}", f"{row['cd'] * 1e4:.2f}", f"{row['mmd_emd'] * 1e2:.2f}", f"{row['gc']:.1f}")
     stdout.print(out_table)
+
+
+def _is_real(dataset: str) -> bool:
+    from scenecomplete.benchmark.realdata import is_real_dataset
+
+    return is_real_dataset(dataset)
+
+
+def _benchmark_real(out, dataset: str, profile: str, seeds: int, limit: Optional[int], workers: int,
+                    overrides: dict[str, object]) -> None:
+    from rich.progress import Progress
+
+    from scenecomplete.benchmark.realdata import run_real_benchmark
+
+    with Progress(console=console) as progress:
+        bar = progress.add_task("real frames", total=limit)
+
+        def advance(scene_id: str) -> None:
+            progress.update(bar, description=f"frame {scene_id}", advance=1)
+
+        summary = run_real_benchmark(out, dataset, profile=profile, seeds=seeds, limit=limit, workers=workers,
+                                     overrides=overrides, progress=advance)
+    table = Table(title=f"{summary['frames']} real frame(s) — {out}/report.md")
+    for column in ("source", "frames", "failed", "table", "count ok", "coverage", "free-space", "oversize", "far", "CPU s/obj"):
+        table.add_column(column)
+    rows = [*summary["per_source"].items(), ("all", summary["overall"])]
+    for source, row in rows:
+        table.add_row(source, str(row["frames"]), str(row["failed"]), f"{row['table_found_fraction']:.2f}",
+                      f"{row['count_ok_fraction']:.2f}", f"{row['coverage']:.3f}", f"{row['free_space_violation']:.4f}",
+                      str(row["oversize_pieces"]), str(row["far_pieces"]), f"{row['cpu_seconds_per_object']:.2f}")
+    stdout.print(table)
+    failed = [bar for bar in summary["bars"].values() if not bar["pass"]]
+    stdout.print(f"bars: {len(summary['bars']) - len(failed)} of {len(summary['bars'])} met"
+                 + ("" if not failed else " — not met: " + "; ".join(b["wording"] for b in failed)))
 
 
 @app.command()

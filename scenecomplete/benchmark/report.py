@@ -136,3 +136,170 @@ def write_preview(path: Path, sample, reconstructions: dict[str, Any]) -> None:
     row = np.concatenate(panels, axis=1)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(encode_png(row))
+
+
+# ---------------------------------------------------------------------------- real frames
+
+TILE_WIDTH = 720
+"""Pixels: width of one frame's row in ``contact_sheet.png`` (three panels of 240)."""
+SHEET_COLUMNS = 4
+
+
+def mask_overlay(rgb: np.ndarray, masks: np.ndarray, indices: list[int]) -> np.ndarray:
+    """``(H, W, 3)`` uint8: ``rgb`` with mask ``k`` blended in ``PALETTE[indices[k]]`` and outlined,
+    so touching masks of one colour family still read as two."""
+    import cv2
+
+    from scenecomplete.pipeline.export import PALETTE
+
+    out = np.asarray(rgb).astype(np.float32) * 0.45
+    for mask, index in zip(masks, indices):
+        colour = PALETTE[index % len(PALETTE)].astype(np.float32)
+        out[mask] = out[mask] * 0.4 + colour * 0.75
+    out = np.clip(out, 0, 255).astype(np.uint8)
+    for mask, index in zip(masks, indices):
+        contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(out, contours, -1, (255, 255, 255), 1)
+    return out
+
+
+def _caption(lines: list[tuple[str, tuple[int, int, int]]], width: int) -> np.ndarray:
+    """A white strip ``width`` wide with one coloured text line per entry, scaled to the width."""
+    import cv2
+
+    scale = max(width / 1400, 0.4)
+    step = int(30 * scale) + 6
+    strip = np.full((step * len(lines) + 6, width, 3), 255, np.uint8)
+    for row, (text, colour) in enumerate(lines):
+        cv2.putText(strip, text, (6, step * (row + 1) - 4), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, max(1, int(2 * scale)),
+                    cv2.LINE_AA)
+    return strip
+
+
+def _contact_caption(record: dict[str, Any]) -> list[tuple[str, tuple[int, int, int]]]:
+    red, green, black = (200, 0, 0), (0, 130, 0), (0, 0, 0)
+    if record.get("failed"):
+        return [(f"{record['scene_id']}  FAILED", red), (str(record.get("error", ""))[:110], red)]
+    ok = record.get("count_ok")
+    first = (f"{record['scene_id']}   pieces {record['pieces']}/{record['counted']}   table "
+             f"{'yes' if record['table_found'] else 'NO'}   coverage {_fmt(record['coverage'], 1, 2)} ({record['reference']})")
+    flags = (f"oversize {record['oversize_pieces']}  far {record['far_pieces']}  free-space {_fmt(record['free_space_violation'], 1, 3)}"
+             f"  cpu {record['cpu_seconds']:.1f}s")
+    agreement = record.get("mask_agreement") or {}
+    if agreement.get("kind") == "instance":
+        flags += f"  mask IoU {_fmt(agreement['mean_iou'], 1, 2)} (+{agreement['unmatched_predicted']} unmatched)"
+    elif agreement.get("kind") == "foreground":
+        flags += f"  fg IoU {_fmt(agreement['iou'], 1, 2)}"
+    bad = ok is False or not record["table_found"] or record["oversize_pieces"] or record["far_pieces"]
+    return [(first, green if ok and record["table_found"] else red), (flags, red if bad else black)]
+
+
+def contact_row(outcome: Any, width: int | None = None) -> np.ndarray:
+    """One frame as ``(H', width, 3)`` uint8: input RGB | segment masks | reconstruction rendered
+    from the camera (the preview's renderer), above a caption; ``width`` None keeps full size."""
+    import cv2
+
+    rgb = outcome.rgb
+    record = outcome.record
+    if record.get("failed") or not len(outcome.masks):
+        panels = [rgb, (rgb * 0.35).astype(np.uint8), (rgb * 0.35).astype(np.uint8)]
+    else:
+        panels = [rgb, mask_overlay(rgb, outcome.masks, outcome.mask_indices)]
+        panels.append(instance_panel(outcome.meshes, outcome.intrinsics, rgb, outcome.mesh_indices))
+    row = np.concatenate(panels, axis=1)
+    if width is not None and row.shape[1] != width:
+        row = cv2.resize(row, (width, round(row.shape[0] * width / row.shape[1])), interpolation=cv2.INTER_AREA)
+    return np.concatenate([row, _caption(_contact_caption(record), row.shape[1])], axis=0)
+
+
+def write_contact(path: Path, outcome: Any) -> np.ndarray:
+    """Write a frame's full-size contact row to ``path``; return its small tile for the sheet."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(encode_png(contact_row(outcome)))
+    return contact_row(outcome, TILE_WIDTH)
+
+
+def write_contact_sheet(path: Path, tiles: list[np.ndarray], columns: int = SHEET_COLUMNS) -> None:
+    """All tiles in a grid, ``columns`` across, each cell as tall as the tallest tile."""
+    if not tiles:
+        return
+    height = max(t.shape[0] for t in tiles)
+    width = max(t.shape[1] for t in tiles)
+    rows = -(-len(tiles) // columns)
+    sheet = np.full((rows * (height + 4), min(columns, len(tiles)) * (width + 4), 3), 255, np.uint8)
+    for k, tile in enumerate(tiles):
+        r, c = divmod(k, columns)
+        sheet[r * (height + 4) : r * (height + 4) + tile.shape[0], c * (width + 4) : c * (width + 4) + tile.shape[1]] = tile
+    path.write_bytes(encode_png(sheet))
+
+
+_REAL_COLUMNS = (
+    ("frames", "frames", None), ("failed", "failed", None), ("table found", "table_found_fraction", 2),
+    ("count ok", "count_ok_fraction", 2), ("pieces / counted", None, None), ("coverage", "coverage", 3),
+    ("coverage (ingested)", "coverage_ingested", 3), ("free-space viol.", "free_space_violation", 4),
+    ("below table cm³", "below_table_volume", None), ("below table frac.", "below_table_fraction", 4),
+    ("oversize", "oversize_pieces", None), ("far", "far_pieces", None), ("mask IoU (inst.)", "instance_mean_iou", 3),
+    ("unmatched masks", "instance_unmatched_predicted", None), ("fg IoU", "foreground_iou", 3),
+    ("CPU s / object", "cpu_seconds_per_object", 2), ("wall s / frame", "wall_seconds", 1),
+)
+
+
+def _real_cell(row: dict[str, Any], key: str | None, digits: int | None) -> str:
+    if key is None:
+        return f"{row['pieces']} / {row['counted']}"
+    value = row[key]
+    if key == "below_table_volume":
+        return _fmt(value, 1e6, 1)
+    if key.endswith("_iou") and key.startswith("instance") and not row["instance_frames"]:
+        return "–"
+    if key == "instance_unmatched_predicted" and not row["instance_frames"]:
+        return "–"
+    if key == "foreground_iou" and not row["foreground_frames"]:
+        return "–"
+    return str(value) if digits is None else _fmt(value, 1, digits)
+
+
+def write_real_report(out_dir: Path, summary: dict[str, Any], records: list[dict[str, Any]]) -> Path:
+    """``report.md`` of a real-data run: the bars, a per-source table and a per-frame table."""
+    overall = summary["overall"]
+    lines = [
+        "# SceneComplete on real frames",
+        "",
+        f"Dataset: `{summary['dataset']}` — {overall['frames']} frame(s), {overall['failed']} failed. Pipeline profile "
+        f"`{summary['profile']}`, {summary['seeds']} seed(s), {summary['workers']} thread(s). No ground-truth meshes: "
+        "each frame is judged against its own depth (definitions in `docs/realdata.md`).",
+        "",
+        "## Bars",
+        "",
+        "| bar | value | pass |",
+        "|---|---|---|",
+    ]
+    for bar in summary["bars"].values():
+        value = bar["value"]
+        shown = str(value) if isinstance(value, int) else _fmt(value, 1, 3)
+        lines.append(f"| {bar['wording']} | {shown} | {'yes' if bar['pass'] else '**no**'} |")
+    header = [name for name, *_ in _REAL_COLUMNS]
+    lines += ["", "## Per source", "", "| source | " + " | ".join(header) + " |", "|---|" + "---|" * len(header)]
+    for source, row in [*summary["per_source"].items(), ("**all**", overall)]:
+        lines.append(f"| {source} | " + " | ".join(_real_cell(row, key, d) for _, key, d in _REAL_COLUMNS) + " |")
+    lines += ["", "## Per frame", "",
+              "| frame | table | pieces / counted | count ok | coverage | reference | free-space | oversize | far | mask | CPU s | note |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in records:
+        if r.get("failed"):
+            lines.append(f"| {r['scene_id']} | | | | | | | | | | | failed: {str(r.get('error', '')).replace('|', '/')[:160]} |")
+            continue
+        agreement = r.get("mask_agreement") or {}
+        mask = {"instance": lambda a: f"IoU {_fmt(a['mean_iou'], 1, 2)}, +{a['unmatched_predicted']}",
+                "foreground": lambda a: f"fg {_fmt(a['iou'], 1, 2)}"}.get(agreement.get("kind"), lambda a: "")(agreement)
+        note = r["segmentation_message"] if not r["table_found"] else ""
+        lines.append(
+            f"| [{r['scene_id']}](contact/{r['scene_id']}.png) | {'yes' if r['table_found'] else 'no'} | {r['pieces']} / {r['counted']} | "
+            f"{'yes' if r['count_ok'] else 'no'} | {_fmt(r['coverage'], 1, 3)} | {r['reference']}{' (flagged)' if r['reference_flagged'] else ''} | "
+            f"{_fmt(r['free_space_violation'], 1, 4)} | {r['oversize_pieces']} | {r['far_pieces']} | {mask} | {r['cpu_seconds']:.1f} | {note.replace('|', '/')} |"
+        )
+    lines += ["", f"Peak resident memory of the benchmark process: {summary['peak_rss_mb']:.0f} MB.", "",
+              "![all frames](contact_sheet.png)", ""]
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -112,6 +112,7 @@ class PipelineMethod:
         self.config = load_pipeline_config(profile, seeds=seeds, overrides=overrides)
         self.store = ArtifactStore(str(out_dir / "pipeline-store"))
         self.last_timings: dict[str, float] = {}
+        self.last_manifest: Any = None  # the real-data benchmark reads the stored segmentation through it
         self.last_hypotheses: list[list[trimesh.Trimesh]] = []
         self.workers = workers
 
@@ -119,6 +120,7 @@ class PipelineMethod:
         from scenecomplete.pipeline.runner import reconstruct_frame
 
         manifest = reconstruct_frame(sample.frame, self.config, self.store, workers=self.workers)
+        self.last_manifest = manifest
         self.last_timings = {t.stage: t.seconds for t in manifest.timings}
         produced, self.last_hypotheses = manifest_reconstructions(self.store, manifest, sample.frame.shape)
         return produced
