@@ -37,7 +37,7 @@ def reconstruct_scene_flow(
     """
     config = resolve_config(config)
     store = open_store(out_url, storage_block)
-    frame_ref = ingest_task.with_options(**retry_options())(dataset_url, layout, scene_id, store)
+    frame_ref = ingest_task.with_options(**retry_options())(dataset_url, layout, scene_id, store, config.ingest)
     manifest = reconstruct_scene(frame_ref, config, store, PrefectExecutor())
     create_markdown_artifact(
         key=_artifact_key(f"scene-{scene_id}"), markdown=scene_summary_markdown(manifest, store), description=f"Scene {scene_id}"

@@ -6,7 +6,7 @@ from prefect import task
 
 from scenecomplete.datasets import open_dataset
 from scenecomplete.model import FrameRef, SceneManifest
-from scenecomplete.pipeline.config import PipelineConfig
+from scenecomplete.pipeline.config import IngestConfig, PipelineConfig
 from scenecomplete.pipeline.graph import reconstruct_scene
 from scenecomplete.pipeline.steps import ingest_frame
 from scenecomplete.storage import ArtifactStore
@@ -15,12 +15,14 @@ from tasks.stages import MeteredExecutor
 
 
 @task(name="ingest", task_run_name="ingest-{scene_id}", **retry_options({}))
-def ingest_task(dataset_url: str, layout: str | None, scene_id: str, store: ArtifactStore) -> FrameRef:
-    """Read one frame with its dataset's reader and copy it into the store by content.
+def ingest_task(
+    dataset_url: str, layout: str | None, scene_id: str, store: ArtifactStore, ingest: IngestConfig
+) -> FrameRef:
+    """Read one frame with its dataset's reader, filter its depth, and copy it into the store by content.
 
     Retried like a stage: the dataset may live on the same object store as the results.
     """
-    return ingest_frame(store, open_dataset(dataset_url, layout).read(scene_id).frame)
+    return ingest_frame(store, open_dataset(dataset_url, layout).read(scene_id).frame, ingest)
 
 
 @task(name="reconstruct-scene", task_run_name="scene-{scene_id}", **retry_options({}))
@@ -35,4 +37,4 @@ def reconstruct_scene_task(
     while they run (see ``tasks.stages``), CPU stages none.
     """
     frame = open_dataset(dataset_url, layout).read(scene_id).frame
-    return reconstruct_scene(ingest_frame(store, frame), config, store, MeteredExecutor())
+    return reconstruct_scene(ingest_frame(store, frame, config.ingest), config, store, MeteredExecutor())

@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scenecomplete.errors import InputError
 from scenecomplete.model.artifacts import ArtifactRef
 from scenecomplete.model.camera import CameraIntrinsics
+from scenecomplete.model.objects import Provenance
 from scenecomplete.model.pose import Pose
 from scenecomplete.validation import check_scene_id
 
@@ -178,6 +179,8 @@ class FrameRef(BaseModel):
 
     scene_id: str
     rgb: ArtifactRef = Field(description="8-bit RGB PNG.")
-    depth: ArtifactRef = Field(description="float32 metres, NPY.")
+    depth: ArtifactRef = Field(description="float32 metres, NPY: what every stage reads (filtered when ``ingest`` is set).")
     intrinsics: CameraIntrinsics
     source: str = Field(default="", description="Where the frame was read from.")
+    raw_depth: ArtifactRef | None = Field(default=None, description="The depth as read, before the ingest filter; None without one.")
+    ingest: Provenance | None = Field(default=None, description="The filter that turned raw_depth into depth; None without one.")

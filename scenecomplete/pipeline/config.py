@@ -9,6 +9,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serializer, field_validator
 
 from scenecomplete.errors import ConfigError
+from scenecomplete.geometry.depth_filter import DepthFilterParams
 from scenecomplete.stages.registry import STAGES, BackendConfig, load_backend_config
 
 PROFILES: dict[str, dict[str, str | dict[str, Any]]] = {
@@ -27,6 +28,17 @@ PROFILES: dict[str, dict[str, str | dict[str, Any]]] = {
 }
 
 
+class IngestConfig(BaseModel):
+    """How a frame is cleaned once as it enters the store, before any stage reads it."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    filter_depth: bool = Field(default=True, description="Remove flying pixels and speckle from real-sensor depth.")
+    depth_filter: DepthFilterParams = Field(
+        default_factory=DepthFilterParams, description="Thresholds of the depth filter (geometry.depth_filter)."
+    )
+
+
 class PipelineConfig(BaseModel):
     """Which backend runs each stage, and how many hypotheses the generative stages sample."""
 
@@ -35,6 +47,7 @@ class PipelineConfig(BaseModel):
     profile: str = Field(default="classical", description="Profile the stages came from, or 'custom'.")
     seeds: int = Field(default=4, ge=1, le=64, description="Hypotheses per object (seeds of inpaint and generate).")
     stages: dict[str, BackendConfig] = Field(description="Backend config per stage name.")
+    ingest: IngestConfig = Field(default_factory=IngestConfig, description="Clean-up of the frame at ingest.")
 
     @field_validator("stages", mode="before")
     @classmethod
@@ -66,7 +79,8 @@ def load_pipeline_config(
     """A profile, then a YAML file, then ``stage.field=value`` overrides, each on top of the last.
 
     A YAML file maps stage names to a backend name or ``{backend: name, field: value, ...}``,
-    and may set ``seeds``.
+    and may set ``seeds`` and ``ingest`` (``{filter_depth: false}``, ``{depth_filter: {noise_k: 4}}``).
+    Overrides of the ingest section may go any depth: ``ingest.depth_filter.noise_k=4``.
     """
     if profile not in PROFILES:
         raise ConfigError(f"unknown profile {profile!r} (known: {', '.join(PROFILES)})")
@@ -75,6 +89,7 @@ def load_pipeline_config(
     }
     custom = False
     chosen_seeds = 4
+    ingest: dict[str, Any] = {}
     if config_file is not None:
         try:
             document = yaml.safe_load(Path(config_file).read_text()) or {}
@@ -85,6 +100,10 @@ def load_pipeline_config(
         for key, value in document.items():
             if key == "seeds":
                 chosen_seeds = int(value)
+            elif key == "ingest":
+                if not isinstance(value, Mapping):
+                    raise ConfigError(f"{config_file}: 'ingest' must be a mapping of ingest settings")
+                _merge(ingest, value)
             elif key in STAGES:
                 spec = {"backend": value} if isinstance(value, str) else dict(value)
                 if spec.get("backend", specs[key]["backend"]) != specs[key]["backend"]:
@@ -93,11 +112,16 @@ def load_pipeline_config(
                     specs[key].update(spec)
                 custom = True
             else:
-                raise ConfigError(f"{config_file}: unknown key {key!r} (stages: {', '.join(STAGES)}, seeds)")
+                raise ConfigError(f"{config_file}: unknown key {key!r} (stages: {', '.join(STAGES)}, seeds, ingest)")
     for dotted, value in (overrides or {}).items():
         stage, _, field = dotted.partition(".")
+        if stage == "ingest" and field:
+            _merge(ingest, _nest(field.split("."), value))
+            continue
         if stage not in STAGES or not field:
-            raise ConfigError(f"override {dotted!r} must look like <stage>.<field> or <stage>.backend")
+            raise ConfigError(
+                f"override {dotted!r} must look like <stage>.<field>, <stage>.backend or ingest.<field>[.<field>]"
+            )
         if field == "backend":
             specs[stage] = {"backend": value}
         else:
@@ -107,13 +131,37 @@ def load_pipeline_config(
         chosen_seeds = seeds
     try:
         return PipelineConfig(
-            profile="custom" if custom and _differs(specs, profile) else profile, seeds=chosen_seeds, stages=specs
+            profile="custom" if custom and _differs(specs, profile) else profile,
+            seeds=chosen_seeds,
+            stages=specs,
+            ingest=ingest,
         )
     except ValidationError as error:
-        reasons = "; ".join(str(e["msg"]).removeprefix("Value error, ") for e in error.errors())
+        reasons = "; ".join(_reason(e) for e in error.errors())
         raise ConfigError(f"invalid pipeline configuration: {reasons}") from error
 
 
 def _differs(specs: dict[str, dict[str, Any]], profile: str) -> bool:
     base = PROFILES[profile]
     return any(spec.get("backend") != (base[s] if isinstance(base[s], str) else base[s]["backend"]) for s, spec in specs.items())
+
+
+def _reason(error: Any) -> str:
+    message = str(error["msg"]).removeprefix("Value error, ")
+    # Stage errors name their field themselves; an ingest setting is named by its dotted path.
+    location = error.get("loc") or ()
+    return f"{'.'.join(map(str, location))}: {message}" if location and location[0] == "ingest" else message
+
+
+def _nest(path: list[str], value: Any) -> dict[str, Any]:
+    """``["a", "b"], v`` -> ``{"a": {"b": v}}``."""
+    return {path[0]: _nest(path[1:], value)} if len(path) > 1 else {path[0]: value}
+
+
+def _merge(into: dict[str, Any], update: Mapping[str, Any]) -> None:
+    """Deep-merge ``update`` into ``into``: a nested section set twice keeps both settings."""
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = dict(value) if isinstance(value, Mapping) else value

@@ -18,4 +18,4 @@ def reconstruct_frame(
     ``workers`` > 1 overlaps independent objects and seeds on a thread pool.
     """
     with InProcessExecutor(workers) as executor:
-        return reconstruct_scene(ingest_frame(store, frame), config, store, executor)
+        return reconstruct_scene(ingest_frame(store, frame, config.ingest), config, store, executor)

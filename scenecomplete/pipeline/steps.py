@@ -17,7 +17,9 @@ from typing import Any, TypeVar
 import numpy as np
 
 from scenecomplete.errors import InputError
-from scenecomplete.model import ArtifactRef, FrameRef, ObjectMask, Pose, RGBDFrame
+from scenecomplete.geometry.depth_filter import DEPTH_FILTER_VERSION, filter_depth
+from scenecomplete.model import ArtifactRef, FrameRef, ObjectMask, Pose, Provenance, RGBDFrame
+from scenecomplete.pipeline.config import IngestConfig
 from scenecomplete.pipeline.results import (
     EnumerateResult,
     GenerateResult,
@@ -31,7 +33,7 @@ from scenecomplete.pipeline.results import (
 from scenecomplete.stages.contracts import AmodalView, Candidate, GeneratedShape, GenerationInput, Registration, SceneContext
 from scenecomplete.stages.registry import BackendConfig
 from scenecomplete.stages.shared import bounding_box, lift_mask
-from scenecomplete.storage import ArtifactStore, artifact_digest, artifact_key, sha256_bytes
+from scenecomplete.storage import ArtifactStore, artifact_digest, artifact_key, canonical_json, sha256_bytes
 from scenecomplete.storage.codecs import encode_npy, encode_png
 
 ResultT = TypeVar("ResultT", bound=StepResult)
@@ -165,13 +167,35 @@ def _read(store: ArtifactStore, ref: ArtifactRef, kind: str) -> np.ndarray:
 
 
 
-def ingest_frame(store: ArtifactStore, frame: RGBDFrame) -> FrameRef:
-    """Copy a frame into the store by content (RGB as PNG, depth as float32 metres NPY)."""
+def ingest_frame(store: ArtifactStore, frame: RGBDFrame, ingest: IngestConfig) -> FrameRef:
+    """Copy a frame into the store by content (RGB as PNG, depth as float32 metres NPY).
+
+    With ``ingest.filter_depth`` the depth every stage reads is the filtered one, stored under a
+    key derived from the raw depth's hash, the filter's version and its parameters; the raw
+    depth is kept beside it and the filter is recorded in the reference, so the manifest says
+    what was done, and a change to the filter changes every downstream key and nothing else.
+    """
     rgb_bytes = encode_png(np.asarray(frame.rgb))
-    depth_bytes = encode_npy(np.asarray(frame.depth, dtype=np.float32))
+    raw = np.asarray(frame.depth, dtype=np.float32)
+    raw_bytes = encode_npy(raw)
     rgb = store.put_bytes(f"inputs/{sha256_bytes(rgb_bytes)}.png", rgb_bytes, "image/png")
-    depth = store.put_bytes(f"inputs/{sha256_bytes(depth_bytes)}.npy", depth_bytes, "application/x-npy")
-    return FrameRef(scene_id=frame.scene_id, rgb=rgb, depth=depth, intrinsics=frame.intrinsics, source=frame.source)
+    raw_ref = store.put_bytes(f"inputs/{sha256_bytes(raw_bytes)}.npy", raw_bytes, "application/x-npy")
+    common = {"scene_id": frame.scene_id, "rgb": rgb, "intrinsics": frame.intrinsics, "source": frame.source}
+    if not ingest.filter_depth:
+        return FrameRef(depth=raw_ref, **common)
+    params = ingest.depth_filter.model_dump(mode="json")
+    provenance = Provenance(
+        stage="ingest", backend="depth_filter", version=DEPTH_FILTER_VERSION, params=params, inputs=(raw_ref.sha256,)
+    )
+    digest = artifact_digest(
+        stage="ingest", backend="depth_filter", version=DEPTH_FILTER_VERSION, inputs=[raw_ref.sha256], params=params
+    )
+    filtered, _ = filter_depth(raw, frame.intrinsics.fx, ingest.depth_filter)
+    if not (filtered > 0).any():
+        raise InputError(frame.source or frame.scene_id, "the ingest depth filter removed every depth measurement")
+    depth_bytes = encode_npy(filtered)
+    depth = store.put_bytes(artifact_key("ingest", "depth_filter", digest, "depth.npy"), depth_bytes, "application/x-npy")
+    return FrameRef(depth=depth, raw_depth=raw_ref, ingest=provenance, **common)
 
 
 def load_frame(store: ArtifactStore, ref: FrameRef) -> RGBDFrame:
@@ -182,7 +206,10 @@ def load_frame(store: ArtifactStore, ref: FrameRef) -> RGBDFrame:
 
 
 def _frame_inputs(ref: FrameRef) -> list[str]:
-    return [ref.rgb.sha256, ref.depth.sha256, ref.intrinsics.model_dump_json()]
+    inputs = [ref.rgb.sha256, ref.depth.sha256, ref.intrinsics.model_dump_json()]
+    # The filter by name, version and parameters, not only through the depth it left: a frame
+    # ingested without a filter keeps the keys it had before filters existed.
+    return inputs if ref.ingest is None else [*inputs, f"ingest:{canonical_json(ref.ingest)}"]
 
 
 def load_context(store: ArtifactStore, frame_ref: FrameRef, segmentation: SegmentResult) -> SceneContext:

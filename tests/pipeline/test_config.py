@@ -52,3 +52,28 @@ def test_yaml_with_unknown_key(tmp_path):
     config_file.write_text("genrate: classical\n")
     with pytest.raises(ConfigError, match="unknown key 'genrate'"):
         load_pipeline_config(config_file=config_file)
+
+
+def test_ingest_section_from_yaml_and_overrides(tmp_path):
+    default = load_pipeline_config()
+    assert default.ingest.filter_depth  # real-sensor depth is filtered unless asked otherwise
+    config_file = tmp_path / "pipeline.yaml"
+    config_file.write_text("ingest:\n  depth_filter:\n    noise_k: 4.0\n")
+    config = load_pipeline_config(config_file=config_file, overrides={"ingest.depth_filter.flying_radius_px": 1})
+    assert config.ingest.depth_filter.noise_k == 4.0 and config.ingest.depth_filter.flying_radius_px == 1
+    assert config.profile == "classical"
+    assert not load_pipeline_config(overrides={"ingest.filter_depth": False}).ingest.filter_depth
+    assert PipelineConfig.model_validate_json(config.model_dump_json()) == config
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"ingest.depth_filter.no_such_field": 1}, "ingest.depth_filter.no_such_field"),
+        ({"ingest.depth_filter.noise_k": -1}, "ingest.depth_filter.noise_k"),
+        ({"ingest.filter": True}, "ingest.filter"),
+    ],
+)
+def test_ingest_mistakes_name_the_setting(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        load_pipeline_config(overrides=overrides)
