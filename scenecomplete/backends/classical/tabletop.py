@@ -2,12 +2,17 @@
 
 One call finds the table plane and splits what stands on it into objects, class-agnostically:
 
-1. **Table**: RANSAC plane on the back-projected depth (hypotheses scored on a subsample),
-   refined by least squares, normal towards the camera. The support surface is preferred over
-   an object's face by penalising planes with many points behind them; a plane counts as the
-   table only if it holds enough of the points and its inliers' normals agree with it (a large
-   ball filling the view has a band of points near some plane too). Without a table the
-   analysis goes on over the whole frame and says so in its message.
+0. **Size**: frames larger than VGA are analysed subsampled (masks scaled back up).
+1. **Table**: RANSAC planes on the back-projected depth (hypotheses scored on a subsample),
+   refined by least squares, normal towards the camera, inlier band following the depth noise
+   (which grows with z^2). The support surface is preferred over an object's face by
+   penalising planes with many points behind them; a plane counts as a surface only if its
+   inliers' normals agree with it (a large ball filling the view has a band of points near
+   some plane too). The table is the plane that carries the objects: the largest one, unless a
+   parallel plane well above it covers a table's area (a table standing on the floor). Its
+   extent is the largest connected region of table-coloured, upward-facing pixels at its
+   height (not the other benches of a lab). Without a table the analysis goes on over the
+   whole frame and says so in its message.
 2. **Foreground**: points 6 mm to 0.5 m above the table whose drop onto the plane lands on the
    table (not a wall or the floor beyond it), plus flat things barely above the depth noise
    (a fork, a lid) that a Gaussian model of the table's colour rejects.
@@ -16,13 +21,18 @@ One call finds the table plane and splits what stands on it into objects, class-
    crease (the convexity criterion of LCCP, Stein et al. 2014, on finite-difference normals:
    ``(n_b - n_a) . (x_b - x_a) < 0``), or a colour discontinuity (Lab). Convex creases are not
    edges: they join the faces of one object.
-4. **Merging** on the region adjacency graph, most similar pair first: across boundaries that
-   are mostly neither a depth jump nor concave when the shading-invariant colours are alike,
-   across a concave crease (not a jump) only when the colours are nearly equal (a joint of one
+4. **Merging** on the region adjacency graph, most similar pair first. A boundary is a cut
+   when it is mostly a depth jump, a concave crease, or an occluding step at the scale of a
+   few pixels (real sensors smooth depth edges into ramps). Across other boundaries regions
+   merge when their shading-invariant colours are alike or, geometry first, whatever their
+   colours when together they keep a compact silhouette (print, labels, a box's faces); across
+   a concave crease (not a jump) only when the colours are nearly equal (a joint of one
    object). Fragments (texture, slivers) join an enclosing or same-coloured neighbour first.
 5. **Bridging**: pieces of one object that a nearer object cuts apart (a fork across a box)
    are joined when their colours are alike, what lies between them is in front of them rather
    than visible table, and their facing ends are close in 3D.
+   Regions cut by the image's edge that are flat, float above the table (a gripper), reach
+   the height limit (a wall, a person) or leave the table's extent are background.
 6. **Completion of the masks**: pixels without depth (dropout at edges, dark or shiny spots) and
    the object's lowest millimetres, which the height threshold leaves on the table, join the
    nearest object when their colour is closer to that object's than to the table's.
@@ -37,7 +47,7 @@ import hashlib
 import heapq
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -77,6 +87,29 @@ class TabletopParams(BaseModel):
         gt=0,
         description="Colour distance from the table (in its standard deviations) that marks a flat object.",
     )
+    depth_noise: float = Field(
+        default=0.0015,
+        ge=0,
+        description="Depth noise (one sigma) at 1 m, metres; it grows with depth squared (stereo and ToF sensors).",
+    )
+    support_candidates: int = Field(
+        default=4, ge=1, description="Planes searched for the support surface, largest first."
+    )
+    min_support_fraction: float = Field(
+        default=0.04, ge=0, le=1, description="Fraction of valid depth pixels a smaller support candidate must hold."
+    )
+    min_support_area: float = Field(
+        default=0.08, ge=0, description="Area a support surface above the largest plane must cover, square metres."
+    )
+    min_support_rise: float = Field(
+        default=0.25, ge=0, description="Height a support surface must stand above the largest plane (a table over the floor), metres."
+    )
+    floating_height: float = Field(
+        default=0.04, ge=0, description="Lowest height of a region cut by the image edge above which nothing carries it, metres."
+    )
+    analysis_max_size: int = Field(
+        default=640, ge=64, description="Larger frames are analysed subsampled to this many pixels on their long side."
+    )
     min_height: float = Field(default=0.006, ge=0, description="Height above the table where objects start, metres.")
     max_height: float = Field(default=0.5, gt=0, description="Height above the table where objects end, metres.")
     depth_edge_abs: float = Field(
@@ -96,6 +129,11 @@ class TabletopParams(BaseModel):
     )
     colour_merge: float = Field(
         default=10.0, gt=0, description="Shading-invariant colour distance below which adjacent regions merge."
+    )
+    convex_merge_solidity: float = Field(
+        default=0.7,
+        gt=0,
+        description="Union solidity (area over convex hull) at which regions of any colour merge across a smooth boundary.",
     )
     crease_colour_merge: float = Field(
         default=4.0,
@@ -183,10 +221,59 @@ def analyze_tabletop(
 ) -> TabletopAnalysis:
     """Find the table plane and the objects on it (uncached; see :func:`cached_tabletop_analysis`).
 
+    A frame larger than ``analysis_max_size`` on its long side is analysed subsampled by an
+    integer stride and its masks are scaled back up: the edge, normal and merge scales are
+    tuned in pixels of a VGA frame, and at 1280x720 the per-pixel normals are too noisy for
+    the flatness test while the analysis costs four times as much.
+
     ``trace``, when given, is filled with the intermediate images (cropped to the objects'
-    box) for inspection: edge maps, the over-segmentation and the merged labels.
+    box, at the analysed size) for inspection: edge maps, the over-segmentation and the
+    merged labels.
     """
     params = params or TabletopParams()
+    stride = -(-max(frame.shape) // params.analysis_max_size)
+    if stride <= 1:
+        return _analyze(frame, params, trace)
+    analysis = _analyze(subsample_frame(frame, stride), params, trace)
+    height_px, width_px = frame.shape
+    objects = [
+        replace(
+            obj,
+            mask=cv2.resize(obj.mask.astype(np.uint8), (width_px, height_px), interpolation=cv2.INTER_NEAREST)
+            .astype(bool),
+        )
+        for obj in analysis.objects
+    ]
+    return TabletopAnalysis(
+        table_plane=analysis.table_plane,
+        objects=objects,
+        message=f"{analysis.message} (analysed at 1/{stride} resolution)",
+    )
+
+
+def subsample_frame(frame: RGBDFrame, stride: int) -> RGBDFrame:
+    """``frame`` at every ``stride``-th pixel: depth sampled (never averaged across an edge),
+    colour area-averaged, intrinsics scaled so that each kept pixel sees the same ray."""
+    depth = np.ascontiguousarray(frame.depth[stride // 2 :: stride, stride // 2 :: stride])
+    height_px, width_px = depth.shape
+    rgb = cv2.resize(frame.rgb, (width_px, height_px), interpolation=cv2.INTER_AREA)
+    k = frame.intrinsics
+    offset = (stride - 1) / 2.0  # the kept pixel's centre in the original image, minus its block's
+    intrinsics = k.model_copy(
+        update=dict(
+            fx=k.fx / stride,
+            fy=k.fy / stride,
+            cx=(k.cx - offset) / stride,
+            cy=(k.cy - offset) / stride,
+            width=width_px,
+            height=height_px,
+        )
+    )
+    return RGBDFrame(scene_id=frame.scene_id, rgb=rgb, depth=depth, intrinsics=intrinsics, source=frame.source)
+
+
+def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarray] | None) -> TabletopAnalysis:
+    """:func:`analyze_tabletop` at the frame's own resolution."""
     height_px, width_px = frame.shape
     image_area = height_px * width_px
     valid = frame.valid_depth
@@ -196,7 +283,10 @@ def analyze_tabletop(
     # The table check needs normals of every surface; at half resolution they are cheap enough.
     coarse_valid = valid[::2, ::2]
     coarse_normals, _ = _normals(points[::2, ::2], coarse_valid, max(1, params.normal_radius // 2))
-    plane, plane_note = _find_table(points[valid], points[::2, ::2][coarse_valid], coarse_normals[coarse_valid], params)
+    pixel_area = np.square(depth[valid]) / (frame.intrinsics.fx * frame.intrinsics.fy)
+    plane, plane_note = _find_table(
+        points[valid], points[::2, ::2][coarse_valid], coarse_normals[coarse_valid], pixel_area, params
+    )
     # Colour statistics on a 5x5 blur (noise); colour edges (below) on a 3x3 one (sharper).
     rgb_blur = cv2.GaussianBlur(frame.rgb, (5, 5), 0)
     if plane is not None:
@@ -249,6 +339,7 @@ def analyze_tabletop(
     regions = labels
     labels = _merge_regions(
         labels,
+        depth=depth,
         jump=jump,
         concave=concave,
         rgb=rgb_blur,
@@ -270,7 +361,11 @@ def analyze_tabletop(
     labels = _bridge_occlusions(labels, points, valid, rgb_blur, frame.intrinsics.fx, gap_px, params)
     if trace is not None:
         trace["bridged"] = labels
-    labels = _drop_weak_regions(labels, height, unlike_table, within_table, params, min_pixels=min_pixels)
+    image_edge = np.ones(frame.shape, bool)
+    image_edge[3:-3, 3:-3] = False
+    labels = _drop_weak_regions(
+        labels, height, unlike_table, within_table, image_edge[crop], params, min_pixels=min_pixels
+    )
     if labels.max() == 0:
         return TabletopAnalysis(table_plane=plane, objects=[], message=nothing)
 
@@ -334,49 +429,106 @@ def clear_tabletop_cache() -> None:
 # ------------------------------------------------------------------------------- table
 
 
-def _find_table(
-    points: np.ndarray, check_points: np.ndarray, check_normals: np.ndarray, params: TabletopParams
-) -> tuple[np.ndarray | None, str]:
-    """The table plane of ``(N, 3)`` valid points, or None with the reason; ``(M, 3)``
-    ``check_points`` with their ``(M, 3)`` normals test the plane's flatness.
+def noise_sigma(depth: np.ndarray | float, params: TabletopParams) -> np.ndarray | float:
+    """Depth noise (one sigma, metres) at ``depth`` metres: ``depth_noise * z^2``."""
+    return params.depth_noise * np.square(depth)
 
-    A plane counts as the table when it holds ``min_plane_fraction`` of the points and its
-    inliers are locally planar with its orientation: a gently curved surface (a large ball
-    filling the view) also has a band of points within the threshold of some plane, but
-    their normals disagree with it.
+
+@dataclass(frozen=True)
+class _PlaneCandidate:
+    plane: np.ndarray  # (4,), normal towards the camera
+    fraction: float  # of all valid depth pixels within the threshold
+    agreeing: float  # of its inliers whose normals agree with it
+    area: float  # m^2 its inliers cover
+
+
+def _find_table(
+    points: np.ndarray,
+    check_points: np.ndarray,
+    check_normals: np.ndarray,
+    pixel_area: np.ndarray,
+    params: TabletopParams,
+) -> tuple[np.ndarray | None, str]:
+    """The support surface of ``(N, 3)`` valid points, or None with the reason; ``(M, 3)``
+    ``check_points`` with their ``(M, 3)`` normals test flatness, and ``(N,)`` ``pixel_area``
+    is the area each point's pixel covers at unit incidence (``z^2 / (fx fy)``, m^2).
+
+    Planes are found largest first (each search on the points the earlier ones left). A plane
+    is a surface when its inliers are locally planar with its orientation: a gently curved
+    surface (a large ball filling the view) also has a band of points near some plane, but
+    their normals disagree with it. The table is the plane that carries the objects, not
+    merely the largest: the largest flat plane holding ``min_plane_fraction`` of the points,
+    unless a flat plane parallel to it and ``min_support_rise`` above it (a table standing on
+    the floor) covers ``min_support_area``; then the largest such plane (the tops of the
+    objects on that table are parallel to it and higher, but smaller).
     """
     if len(points) < 100:
         return None, f"no table plane: only {len(points)} pixels have depth"
     rng = np.random.default_rng(params.seed)
-    fit = fit_plane_ransac(
-        points,
-        rng,
-        threshold=params.plane_threshold,
-        iterations=params.ransac_iterations,
-        sample_size=params.ransac_sample,
-        below_penalty=params.below_penalty,
-    )
-    fraction = fit.inlier_count / len(points)
-    if fraction < params.min_plane_fraction:
+    # The inlier band follows the sensor's noise at the frame's typical depth.
+    threshold = max(params.plane_threshold, 4.0 * float(noise_sigma(np.median(points[:, 2]), params)))
+    cos_tolerance = np.cos(np.radians(params.plane_normal_tolerance_deg))
+    usable_normals = np.linalg.norm(check_normals, axis=1) > 0.5
+    candidates: list[_PlaneCandidate] = []
+    remaining = np.ones(len(points), bool)
+    for attempt in range(params.support_candidates):
+        if remaining.sum() < 100:
+            break
+        fit = fit_plane_ransac(
+            points[remaining],
+            rng,
+            threshold=threshold,
+            iterations=params.ransac_iterations,
+            sample_size=params.ransac_sample,
+            # Behind a table standing on the floor lies the floor: only the first search
+            # prefers the surface with nothing behind it.
+            below_penalty=params.below_penalty if attempt == 0 else 0.0,
+        )
+        distance = signed_distance(points, fit.plane)
+        inliers = np.abs(distance) < threshold
+        fraction = float(inliers.mean())
+        if attempt > 0 and fraction < params.min_support_fraction:
+            break
+        on_plane = (np.abs(signed_distance(check_points, fit.plane)) < threshold) & usable_normals
+        agreeing = float(np.mean(check_normals[on_plane] @ fit.plane[:3] > cos_tolerance)) if on_plane.any() else 0.0
+        rays = points[inliers] / np.linalg.norm(points[inliers], axis=1, keepdims=True)
+        incidence = np.maximum(np.abs(rays @ fit.plane[:3]), 0.2)
+        area = float(np.sum(pixel_area[inliers] / incidence))
+        candidates.append(_PlaneCandidate(fit.plane, fraction, agreeing, area))
+        remaining &= np.abs(distance) >= 2 * threshold
+
+    flat = [c for c in candidates if c.agreeing >= 0.5]
+    largest = candidates[0]
+    base = largest if flat and flat[0] is largest and largest.fraction >= params.min_plane_fraction else None
+    if base is None:
+        if largest.fraction < params.min_plane_fraction:
+            return None, (
+                f"no table plane: the largest plane covers {largest.fraction:.0%} of the depth pixels "
+                f"(needs {params.min_plane_fraction:.0%})"
+            )
         return None, (
-            f"no table plane: the largest plane covers {fraction:.0%} of the depth pixels "
-            f"(needs {params.min_plane_fraction:.0%})"
+            f"no table plane: the largest plane ({largest.fraction:.0%} of the depth pixels) is not a flat "
+            f"surface (only {largest.agreeing:.0%} of its points have normals within "
+            f"{params.plane_normal_tolerance_deg:g} degrees)"
         )
-    on_plane = np.abs(signed_distance(check_points, fit.plane)) < params.plane_threshold
-    inlier_normals = check_normals[on_plane]
-    inlier_normals = inlier_normals[np.linalg.norm(inlier_normals, axis=1) > 0.5]
-    if len(inlier_normals):
-        agreeing = float(
-            np.mean(inlier_normals @ fit.plane[:3] > np.cos(np.radians(params.plane_normal_tolerance_deg)))
+    parallel_cos = np.cos(np.radians(params.plane_normal_tolerance_deg))
+    above = [
+        c
+        for c in flat
+        if c is not base
+        and c.plane[:3] @ base.plane[:3] > parallel_cos
+        and c.area >= params.min_support_area
+        # A table over the floor, not the tops of the objects standing on the larger plane.
+        and base.plane[3] - c.plane[3] >= params.min_support_rise
+    ]
+    if above:
+        table = max(above, key=lambda c: c.area)
+        rise = base.plane[3] - table.plane[3]
+        return table.plane, (
+            f"table plane covers {table.fraction:.0%} of the depth pixels ({table.area:.2f} m2, "
+            f"{rise:.2f} m above a larger plane)"
         )
-    else:
-        agreeing = 0.0
-    if agreeing < 0.5:
-        return None, (
-            f"no table plane: the largest plane ({fraction:.0%} of the depth pixels) is not a flat surface "
-            f"(only {agreeing:.0%} of its points have normals within {params.plane_normal_tolerance_deg:g} degrees)"
-        )
-    return fit.plane, f"table plane covers {fraction:.0%} of the depth pixels"
+    return base.plane, f"table plane covers {base.fraction:.0%} of the depth pixels"
 
 
 # ------------------------------------------------------------------------------- pixel cues
@@ -403,23 +555,43 @@ def _foreground_on_table(
         ``table_pixels`` (the table itself), ``unlike_table`` (colours the table does not
         have) and ``within_table`` (points over the table's extent, shrunk by 1 cm).
     """
-    at_table = valid & (np.abs(height) <= params.min_height)
+    # The height where objects start follows the depth noise: a far table is noisier.
+    min_height = np.maximum(params.min_height, 3.0 * noise_sigma(points[..., 2], params))
+    at_table = valid & (np.abs(height) <= min_height)
     # Only what stands over the table counts: not the wall or the floor seen beyond it. The
     # table's extent comes from pixels at its height that also face up (a wall meets the
     # table's height along its foot, but faces sideways).
-    facing_up = at_table[::2, ::2] & (np.einsum("hwc,c->hw", coarse_normals, plane[:3].astype(np.float32)) > 0.85)
-    over_table, within_table = _over_table(points, plane, points[::2, ::2][facing_up], valid)
-    standing = over_table & (height > params.min_height) & (height < params.max_height)
-    # Flat things (a fork, a lid) barely rise above the depth noise; their colour tells them
-    # from the table. Isolated specks of either kind are noise.
+    # The table's colour: flat things (a fork, a lid) barely rise above the depth noise, and
+    # it is the colour that tells them from the table.
     lab = cv2.cvtColor(rgb_blur.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
     unlike_table = valid & _unlike_table(lab, at_table, params)
+    # A mat on a bench, a table among others: the surface the objects stand on is the largest
+    # connected region at the table's height that faces up and has the table's colour.
+    facing_up = at_table[::2, ::2] & (np.einsum("hwc,c->hw", coarse_normals, plane[:3].astype(np.float32)) > 0.85)
+    surface = _main_surface(facing_up & ~unlike_table[::2, ::2])
+    over_table, within_table = _over_table(points, plane, points[::2, ::2][surface], valid)
+    standing = over_table & (height > min_height) & (height < params.max_height)
     # Pixels right next to a standing object mix its colour into the table's (blur,
     # antialiasing): they are the object's outline, not a flat object.
     outline = cv2.dilate(standing.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     flat = _open(over_table & at_table & unlike_table & ~outline, ~valid)
     foreground = _open(standing, ~valid) | flat
     return foreground, at_table & ~flat, unlike_table, within_table
+
+
+def _main_surface(table: np.ndarray) -> np.ndarray:
+    """``(H, W)`` bool: the largest connected region of the ``(H, W)`` table pixels.
+
+    Other tables, shelves and benches at the same height (a lab behind the workspace, the
+    bench around a mat) lie in the table's plane too, but they are not where the objects
+    stand. Gaps of a few pixels (cables, shadows without depth) are closed first.
+    """
+    closed = cv2.morphologyEx(table.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
+    if count <= 1:
+        return table
+    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    return table & (labels == largest)
 
 
 def _over_table(
@@ -658,9 +830,51 @@ def colour_distance(rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
     return chroma * darkness + lightness
 
 
+def _occluding_steps(depth: np.ndarray, labels: np.ndarray, axis: int, params: TabletopParams) -> np.ndarray:
+    """``(H, W-1)`` (axis 1) or ``(H-1, W)`` (axis 0) bool: the boundary between the pixel and
+    its next neighbour along ``axis`` is concave at the scale of a few pixels.
+
+    Real sensors smooth a depth edge into a ramp several pixels wide, and the pixel-scale jump
+    and crease tests miss it. Here each side's surface, seen ``normal_radius`` and twice that
+    many pixels from the boundary (beyond the ramp), is extrapolated across it: where the other side lies *nearer* than that
+    extrapolation by more than the depth-jump threshold, the boundary is an occlusion or a
+    concave contact, as in the convexity criterion of LCCP at a wider support. A convex
+    crease (a box's edge) or print on one surface does not trigger it, from either side.
+    Only pairs whose samples all lie in the two regions count.
+    """
+    k = params.normal_radius
+    d = np.moveaxis(depth, axis, -1)
+    lab = np.moveaxis(labels, axis, -1)
+    n = d.shape[-1]
+    out = np.zeros(d.shape[:-1] + (n - 1,), bool)
+    if n < 4 * k + 2:
+        return np.moveaxis(out, -1, axis)
+
+    def at(offset: int, array: np.ndarray) -> np.ndarray:
+        # Samples at u + offset for the boundaries between u and u+1, u in [2k, n-2k-2].
+        return array[..., 2 * k + offset : n - 2 * k - 1 + offset]
+
+    # Each side's surface from two samples k and 2k pixels from the boundary: beyond the ramp.
+    a_outer, a_inner = at(-2 * k, d), at(-k, d)
+    b_inner, b_outer = at(k + 1, d), at(2 * k + 1, d)
+    la, lb = at(0, lab), at(1, lab)
+    defined = (
+        (la > 0) & (lb > 0) & (la != lb)
+        & (at(-2 * k, lab) == la) & (at(-k, lab) == la) & (at(k + 1, lab) == lb) & (at(2 * k + 1, lab) == lb)
+        & (a_outer > 0) & (a_inner > 0) & (b_inner > 0) & (b_outer > 0)
+    )  # fmt: skip
+    reach = (2 * k + 1) / k  # from the inner sample of one side to the inner sample of the other
+    threshold = np.maximum(params.depth_edge_abs, params.depth_edge_rel * 0.5 * (a_inner + b_inner))
+    b_nearer = b_inner < a_inner + reach * (a_inner - a_outer) - threshold
+    a_nearer = a_inner < b_inner + reach * (b_inner - b_outer) - threshold
+    out[..., 2 * k : n - 2 * k - 1] = defined & (b_nearer | a_nearer)
+    return np.moveaxis(out, -1, axis)
+
+
 def _merge_regions(
     labels: np.ndarray,
     *,
+    depth: np.ndarray,
     jump: np.ndarray,
     concave: np.ndarray,
     rgb: np.ndarray,
@@ -689,9 +903,10 @@ def _merge_regions(
     # and each region's whole outline (pairs with any other label, the background included).
     codes, n_jump, n_geometric = [], [], []
     perimeter = np.zeros(count + 1)
-    for first, second in (
-        (np.s_[:, :-1], np.s_[:, 1:]),
-        (np.s_[:-1, :], np.s_[1:, :]),
+    occluding = {axis: _occluding_steps(depth, labels, axis, params) for axis in (0, 1)}
+    for axis, (first, second) in (
+        (1, (np.s_[:, :-1], np.s_[:, 1:])),
+        (0, (np.s_[:-1, :], np.s_[1:, :])),
     ):
         la, lb = labels[first], labels[second]
         differ = la != lb
@@ -701,7 +916,9 @@ def _merge_regions(
         codes.append(low.astype(np.int64) * (count + 1) + high)
         jumped = jump[first] | jump[second]
         n_jump.append(jumped[across])
-        n_geometric.append((jumped | concave[first] | concave[second])[across])
+        stepped = np.zeros_like(across)
+        stepped[across] = occluding[axis][across]
+        n_geometric.append((jumped | concave[first] | concave[second] | stepped)[across])
     codes_all = np.concatenate(codes)
     if codes_all.size == 0:
         return labels
@@ -726,6 +943,20 @@ def _merge_regions(
             parent[x], x = root, parent[x]
         return root
 
+    # Each region's convex hull (pixel coordinates), for the silhouette a merge would make.
+    hulls: dict[int, np.ndarray] = {}
+    for label, box in enumerate(ndimage.find_objects(labels), start=1):
+        if box is not None:
+            v, u = np.nonzero(labels[box] == label)
+            pixels = np.column_stack([u + box[1].start, v + box[0].start]).astype(np.int32)
+            hulls[label] = cv2.convexHull(pixels).reshape(-1, 2)
+
+    def union_solidity(a: int, b: int) -> float:
+        hull = cv2.convexHull(np.concatenate([hulls[a], hulls[b]]))
+        # Pixel centres: the hull of a region's pixels is about half its outline short of its area.
+        hull_area = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0
+        return float((area[a] + area[b]) / hull_area)
+
     def priority(a: int, b: int) -> float | None:
         """Merge priority of two current regions (lower first), None if they must stay apart."""
         total, jumped, geometric = adjacency[a][b]
@@ -747,6 +978,11 @@ def _merge_regions(
                 return -1e6 + area[small] + distance - total / 10.0
         if not cut and distance < params.colour_merge:
             return distance
+        if not cut and union_solidity(a, b) >= params.convex_merge_solidity:
+            # Print, labels and the faces of one box differ in colour but join without a step
+            # or a concave crease, and together they still make one compact silhouette; two
+            # objects side by side seldom do. After the colour matches, so those go first.
+            return params.colour_merge + distance
         # A concave crease without a depth step between regions of one and the same colour is
         # most often a joint of one object (a drill's handle, a bottle's neck), not two objects.
         if jump_fraction <= 0.2 and distance < params.crease_colour_merge:
@@ -770,6 +1006,7 @@ def _merge_regions(
             continue  # stale: one side merged or changed since this entry was pushed
         # Merge b into a: sum statistics, combine boundaries, re-score a's boundaries.
         parent[b] = a
+        hulls[a] = cv2.convexHull(np.concatenate([hulls[a], hulls.pop(b)])).reshape(-1, 2)
         area[a] += area[b]
         rgb_sum[a] += rgb_sum[b]
         perimeter[a] += perimeter[b] - 2 * adjacency[a][b][0]
@@ -894,6 +1131,7 @@ def _drop_weak_regions(
     height: np.ndarray | None,
     unlike_table: np.ndarray,
     within_table: np.ndarray,
+    image_edge: np.ndarray,
     params: TabletopParams,
     *,
     min_pixels: int,
@@ -901,7 +1139,10 @@ def _drop_weak_regions(
     """Relabel 1..K keeping regions with at least ``min_pixels`` that stand mostly over the table
     and rise ``min_object_height`` above it (flat specks of table noise do not) or, flat,
     mostly differ from the table's colour (twice the pixels needed: colour alone is weaker
-    evidence)."""
+    evidence). A region touching ``image_edge`` (``(H, W)`` bool, the image's outer pixels)
+    is dropped when it is flat, when its lower standing points (the lowest quarter) float
+    ``floating_height`` above the table, when it reaches the height limit, or when a tenth of it
+    lies beyond the table's extent."""
     count = int(labels.max())
     if count == 0:
         return labels
@@ -914,6 +1155,27 @@ def _drop_weak_regions(
         flat_object = (coloured >= 0.6 * area) & (area >= 2 * min_pixels)
         over = np.bincount(labels.ravel(), weights=within_table.ravel().astype(np.float64), minlength=count + 1)
         keep &= (tall | flat_object) & (over >= 0.5 * area)
+        # Cut by the image's edge and held above the table (a robot's gripper, a shelf, a
+        # person's arm): nothing in view carries it, so it is not on the table.
+        at_edge = np.bincount(labels.ravel(), weights=image_edge.ravel().astype(np.float64), minlength=count + 1) > 0
+        for label in np.nonzero(keep & at_edge)[0]:
+            # Its standing part: the mask also holds table-height pixels (outline, shadow).
+            own = (labels == label) & (height > params.min_height)
+            if not own.any():
+                keep[label] = False
+                continue
+            low, top = np.percentile(height[own], [25, 95])
+            # Cut by the height limit too, it goes on above the workspace (a wall, a person);
+            # partly beyond the table's extent, it is what stands behind the table.
+            if (
+                not tall[label]
+                or low > params.floating_height
+                or top > 0.9 * params.max_height
+                or over[label] < 0.9 * area[label]
+            ):
+                # A flat region at the image's edge is the table's own texture or what lies
+                # beyond it, seen at the table's height; a flat object lies on the table.
+                keep[label] = False
     relabel = np.zeros(count + 1, np.int32)
     relabel[keep] = np.arange(1, keep.sum() + 1, dtype=np.int32)
     return relabel[labels]

@@ -101,12 +101,17 @@ def test_objects_named_by_colour_and_shape(cluttered):
     assert names == {"red box", "blue cylinder", "yellow box", "green round object"}
 
 
-def test_flush_boxes_split_by_colour():
-    """Two boxes whose front faces are one plane: no depth or crease between them."""
+def test_flush_boxes_split_by_colour_only_when_colour_is_trusted():
+    """Two boxes whose front faces are one plane: no depth or crease between them, only colour.
+
+    Geometry decides first (real objects are printed), so by default they make one compact
+    silhouette and merge; with the colour-blind merge off, colour splits them.
+    """
     scene = flush_boxes_scene(np.random.default_rng(1))
-    analysis = analyze_tabletop(scene.frame)
-    assert len(analysis.objects) == 2
-    assert best_iou_per_truth(analysis.objects, scene.masks).min() >= 0.8
+    trusted = analyze_tabletop(scene.frame, TabletopParams(convex_merge_solidity=1.5))
+    assert len(trusted.objects) == 2
+    assert best_iou_per_truth(trusted.objects, scene.masks).min() >= 0.8
+    assert len(analyze_tabletop(scene.frame).objects) == 1
 
 
 def test_pixels_without_depth_stay_in_the_mask(cluttered):

@@ -1,0 +1,109 @@
+"""The tabletop analysis on what real views hold and the generated scenes did not: a table
+standing on the floor, large frames, printed objects, and depth edges a sensor smoothed into
+ramps."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from scenecomplete.backends.classical.tabletop import (
+    TabletopParams,
+    _occluding_steps,
+    analyze_tabletop,
+)
+from scenecomplete.geometry.plane import plane_angle_deg
+from scenecomplete.model import CameraIntrinsics, RGBDFrame
+from tests.backends.classical.tabletop_scenes import Primitive, cluttered_scene, look_at, render
+
+RED_BOX = Primitive("box", (0.07, 0.05, 0.10), (-0.06, 0.02), (200, 30, 30), "red")
+BLUE_CYLINDER = Primitive("cylinder", (0.03, 0.12), (0.07, 0.05), (40, 70, 200), "blue")
+
+
+def best_iou(objects, truth: np.ndarray) -> float:
+    return max(((o.mask & truth).sum() / max(1, (o.mask | truth).sum()) for o in objects), default=0.0)
+
+
+def test_a_small_table_standing_on_the_floor_is_the_support():
+    """The floor fills more of the view than the table top, but the objects stand on the top."""
+    floor = trimesh.creation.box(extents=(4.0, 4.0, 0.02))
+    floor.apply_translation([0.0, 0.5, -0.46])
+    top = trimesh.creation.box(extents=(0.40, 0.30, 0.03))
+    top.apply_translation([0.0, 0.05, -0.015])
+    scene = render(
+        [RED_BOX, BLUE_CYLINDER],
+        np.random.default_rng(0),
+        table=False,
+        extra_meshes=[(floor, (60, 70, 90)), (top, (170, 140, 100))],
+        eye=(0.0, -0.55, 0.65),
+        target=(0.0, 0.1, -0.1),
+    )
+    analysis = analyze_tabletop(scene.frame)
+    assert analysis.table_plane is not None
+    # The camera is 0.65 m above the table top and 1.10 m above the floor.
+    assert abs(analysis.table_plane[3] - 0.65) < 0.02
+    assert "above a larger plane" in analysis.message
+    assert len(analysis.objects) == 2
+    assert min(best_iou(analysis.objects, m) for m in scene.masks) >= 0.7
+    # Without the search for a support surface above the largest plane, the floor is taken.
+    floor_only = analyze_tabletop(scene.frame, TabletopParams(support_candidates=1))
+    assert abs(floor_only.table_plane[3] - 1.10) < 0.03
+
+
+def render_pose(*, eye, target) -> np.ndarray:
+    """4x4 world-to-camera transform of the test renderer's camera."""
+    return np.linalg.inv(look_at(np.array(eye), np.array(target)))
+
+
+def test_a_large_frame_is_analysed_subsampled_with_full_size_masks():
+    scene = cluttered_scene(np.random.default_rng(0))
+    frame = scene.frame
+    k = frame.intrinsics
+    big = RGBDFrame(
+        scene_id="big",
+        rgb=np.repeat(np.repeat(frame.rgb, 2, axis=0), 2, axis=1),
+        depth=np.repeat(np.repeat(frame.depth, 2, axis=0), 2, axis=1),
+        intrinsics=CameraIntrinsics(
+            fx=2 * k.fx, fy=2 * k.fy, cx=2 * k.cx + 0.5, cy=2 * k.cy + 0.5, width=2 * k.width, height=2 * k.height
+        ),
+    )
+    small = analyze_tabletop(frame)
+    analysis = analyze_tabletop(big)
+    assert "1/2 resolution" in analysis.message
+    assert len(analysis.objects) == len(small.objects) == 4
+    assert all(o.mask.shape == big.shape for o in analysis.objects)
+    truths = [np.repeat(np.repeat(m, 2, axis=0), 2, axis=1) for m in scene.masks]
+    assert min(best_iou(analysis.objects, m) for m in truths) >= 0.8
+    assert plane_angle_deg(analysis.table_plane, small.table_plane) < 0.5
+    # Analysed at full size, the same frame's finer pixels give other edge scales.
+    assert "resolution" not in analyze_tabletop(big, TabletopParams(analysis_max_size=2000)).message
+
+
+def test_a_printed_box_is_one_object():
+    """A label covering most of a box's front face, barely proud of it: colour alone changes."""
+    box = Primitive("box", (0.10, 0.06, 0.14), (0.0, 0.05), (200, 30, 30), "red")
+    label = trimesh.creation.box(extents=(0.08, 0.002, 0.09))
+    label.apply_translation([0.0, 0.05 - 0.03 - 0.0005, 0.07])
+    scene = render([box], np.random.default_rng(0), extra_meshes=[(label, (240, 230, 60))])
+    analysis = analyze_tabletop(scene.frame)
+    assert len(analysis.objects) == 1
+    # The box's mask holds only the pixels where the box itself (not the label) was hit.
+    assert (analysis.objects[0].mask & scene.masks[0]).sum() >= 0.9 * scene.masks[0].sum()
+    assert analysis.objects[0].mask.sum() >= 1.5 * scene.masks[0].sum()
+
+
+def test_a_smoothed_depth_step_is_occluding_and_a_convex_crease_is_not():
+    width = 40
+    u = np.arange(width, dtype=np.float32)
+    labels = np.where(u < 20, 1, 2)[None, :].repeat(5, axis=0).astype(np.int32)
+    # A near surface at 0.70 m meeting a far one at 0.78 m through a 6-pixel ramp.
+    ramp = np.interp(u, [0, 17, 23, width - 1], [0.70, 0.70, 0.78, 0.78]).astype(np.float32)
+    # A box's edge facing the camera: depth grows away from the edge on both sides.
+    crease = (0.70 + 0.002 * np.abs(u - 19.5)).astype(np.float32)
+    # Print on one slanted face: a steady slope and nothing else.
+    slope = (0.70 + 0.002 * u).astype(np.float32)
+    params = TabletopParams()
+    for depth, expected in ((ramp, True), (crease, False), (slope, False)):
+        steps = _occluding_steps(np.repeat(depth[None], 5, axis=0), labels, 1, params)
+        assert steps[:, 19].all() == expected
+        assert not steps[:, :15].any() and not steps[:, 24:].any()
