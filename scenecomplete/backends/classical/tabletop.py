@@ -31,8 +31,8 @@ One call finds the table plane and splits what stands on it into objects, class-
 5. **Bridging**: pieces of one object that a nearer object cuts apart (a fork across a box)
    are joined when their colours are alike, what lies between them is in front of them rather
    than visible table, and their facing ends are close in 3D.
-   Regions cut by the image's edge that are flat, float above the table (a gripper), reach
-   the height limit (a wall, a person) or leave the table's extent are background.
+   Regions cut by the image's edge that barely rise above the table, reach the height limit
+   (a wall, a person) or leave the table's extent (a gripper over its edge) are background.
 6. **Completion of the masks**: pixels without depth (dropout at edges, dark or shiny spots) and
    the object's lowest millimetres, which the height threshold leaves on the table, join the
    nearest object when their colour is closer to that object's than to the table's.
@@ -104,11 +104,13 @@ class TabletopParams(BaseModel):
     min_support_rise: float = Field(
         default=0.25, ge=0, description="Height a support surface must stand above the largest plane (a table over the floor), metres."
     )
-    floating_height: float = Field(
-        default=0.04, ge=0, description="Lowest height of a region cut by the image edge above which nothing carries it, metres."
-    )
     analysis_max_size: int = Field(
         default=640, ge=64, description="Larger frames are analysed subsampled to this many pixels on their long side."
+    )
+    surface_colour_sigma: float = Field(
+        default=3.0,
+        gt=0,
+        description="Colour distance from the table (in its standard deviations) within which a pixel extends its surface.",
     )
     min_height: float = Field(default=0.006, ge=0, description="Height above the table where objects start, metres.")
     max_height: float = Field(default=0.5, gt=0, description="Height above the table where objects end, metres.")
@@ -135,6 +137,12 @@ class TabletopParams(BaseModel):
         gt=0,
         description="Union solidity (area over convex hull) at which regions of any colour merge across a smooth boundary.",
     )
+    seen_into_colour_merge: float = Field(
+        default=20.0, gt=0, description="Colour distance below which a region seen behind another may be its inside."
+    )
+    seen_into_solidity: float = Field(
+        default=0.8, gt=0, description="Union solidity at which a region seen behind another is its inside (a bowl's)."
+    )
     crease_colour_merge: float = Field(
         default=4.0,
         ge=0,
@@ -154,6 +162,9 @@ class TabletopParams(BaseModel):
     )
     min_object_height: float = Field(
         default=0.012, ge=0, description="Objects must reach this height above the table, metres."
+    )
+    min_over_table: float = Field(
+        default=0.8, ge=0, le=1, description="Fraction of an object that must lie over the table's extent."
     )
     bridge_gap_fraction: float = Field(
         default=0.08,
@@ -360,7 +371,9 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
     gap_px = round(params.bridge_gap_fraction * max(height_px, width_px))
     labels = _bridge_occlusions(labels, points, valid, rgb_blur, frame.intrinsics.fx, gap_px, params)
     if trace is not None:
-        trace["bridged"] = labels
+        trace.update(bridged=labels, within_table=within_table)
+        if height is not None:
+            trace["height"] = height
     image_edge = np.ones(frame.shape, bool)
     image_edge[3:-3, 3:-3] = False
     labels = _drop_weak_regions(
@@ -564,11 +577,19 @@ def _foreground_on_table(
     # The table's colour: flat things (a fork, a lid) barely rise above the depth noise, and
     # it is the colour that tells them from the table.
     lab = cv2.cvtColor(rgb_blur.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
-    unlike_table = valid & _unlike_table(lab, at_table, params)
+    # Its colour where things stand on it (a mat on a bench, a table among others at its
+    # height): the table pixels around what rises above the table.
+    rising = (valid & (height > min_height) & (height < params.max_height)).astype(np.uint8)
+    near = cv2.dilate(rising, np.ones((31, 31), np.uint8)) & ~cv2.dilate(rising, np.ones((7, 7), np.uint8))
+    around = at_table & near.astype(bool)
+    colour_distance_sq = _table_colour_distance(lab, around if around.sum() >= 500 else at_table)
+    # No model of the table's colour (too few table pixels): nothing is told from it by colour.
+    unlike_table = valid & np.isfinite(colour_distance_sq) & (colour_distance_sq > params.table_colour_sigma**2)
+    like_table = ~np.isfinite(colour_distance_sq) | (colour_distance_sq <= params.surface_colour_sigma**2)
     # A mat on a bench, a table among others: the surface the objects stand on is the largest
     # connected region at the table's height that faces up and has the table's colour.
     facing_up = at_table[::2, ::2] & (np.einsum("hwc,c->hw", coarse_normals, plane[:3].astype(np.float32)) > 0.85)
-    surface = _main_surface(facing_up & ~unlike_table[::2, ::2])
+    surface = _main_surface(facing_up & like_table[::2, ::2])
     over_table, within_table = _over_table(points, plane, points[::2, ::2][surface], valid)
     standing = over_table & (height > min_height) & (height < params.max_height)
     # Pixels right next to a standing object mix its colour into the table's (blur,
@@ -646,8 +667,9 @@ def _open(mask: np.ndarray, unknown: np.ndarray) -> np.ndarray:
     return opened.astype(bool) & mask
 
 
-def _unlike_table(lab: np.ndarray, table: np.ndarray, params: TabletopParams) -> np.ndarray:
-    """``(H, W)`` bool: pixels whose colour is unlikely under the table's colour distribution.
+def _table_colour_distance(lab: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """``(H, W)`` float32: each pixel's squared Mahalanobis distance from the table's colour
+    (in its standard deviations; infinite where the table has too few pixels to model).
 
     The table's Lab colour is modelled as one Gaussian, estimated on its pixels and re-estimated
     without the 3-sigma outliers (objects' lowest parts, flat objects). Lightness gets extra
@@ -655,7 +677,7 @@ def _unlike_table(lab: np.ndarray, table: np.ndarray, params: TabletopParams) ->
     """
     samples = lab[table]
     if len(samples) < 100:
-        return np.zeros(table.shape, bool)
+        return np.full(table.shape, np.inf, np.float32)
     samples = samples[:: max(1, len(samples) // 20000)].astype(np.float64)
     extra = np.diag([4.0**2, 2.0**2, 2.0**2])
     inside = np.ones(len(samples), bool)
@@ -665,8 +687,7 @@ def _unlike_table(lab: np.ndarray, table: np.ndarray, params: TabletopParams) ->
         centred = samples - mean
         inside = np.einsum("ni,ij,nj->n", centred, precision, centred) < 9.0
     centred = (lab - mean.astype(np.float32)).reshape(-1, 3)
-    distance_sq = np.einsum("ni,ij,nj->n", centred, precision.astype(np.float32), centred).reshape(table.shape)
-    return distance_sq > params.table_colour_sigma**2
+    return np.einsum("ni,ij,nj->n", centred, precision.astype(np.float32), centred).reshape(table.shape)
 
 
 def _denoised_depth(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -830,9 +851,12 @@ def colour_distance(rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
     return chroma * darkness + lightness
 
 
-def _occluding_steps(depth: np.ndarray, labels: np.ndarray, axis: int, params: TabletopParams) -> np.ndarray:
-    """``(H, W-1)`` (axis 1) or ``(H-1, W)`` (axis 0) bool: the boundary between the pixel and
-    its next neighbour along ``axis`` is concave at the scale of a few pixels.
+def _occluding_steps(
+    depth: np.ndarray, labels: np.ndarray, axis: int, params: TabletopParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(H, W-1)`` (axis 1) or ``(H-1, W)`` (axis 0) bools: whether the boundary between the
+    pixel and its next neighbour along ``axis`` is concave at the scale of a few pixels, and
+    whether the first or the second side of it lies in front (occludes the other).
 
     Real sensors smooth a depth edge into a ramp several pixels wide, and the pixel-scale jump
     and crease tests miss it. Here each side's surface, seen ``normal_radius`` and twice that
@@ -847,8 +871,9 @@ def _occluding_steps(depth: np.ndarray, labels: np.ndarray, axis: int, params: T
     lab = np.moveaxis(labels, axis, -1)
     n = d.shape[-1]
     out = np.zeros(d.shape[:-1] + (n - 1,), bool)
+    first_front, second_front = out.copy(), out.copy()
     if n < 4 * k + 2:
-        return np.moveaxis(out, -1, axis)
+        return np.moveaxis(out, -1, axis), np.moveaxis(first_front, -1, axis), np.moveaxis(second_front, -1, axis)
 
     def at(offset: int, array: np.ndarray) -> np.ndarray:
         # Samples at u + offset for the boundaries between u and u+1, u in [2k, n-2k-2].
@@ -867,8 +892,11 @@ def _occluding_steps(depth: np.ndarray, labels: np.ndarray, axis: int, params: T
     threshold = np.maximum(params.depth_edge_abs, params.depth_edge_rel * 0.5 * (a_inner + b_inner))
     b_nearer = b_inner < a_inner + reach * (a_inner - a_outer) - threshold
     a_nearer = a_inner < b_inner + reach * (b_inner - b_outer) - threshold
-    out[..., 2 * k : n - 2 * k - 1] = defined & (b_nearer | a_nearer)
-    return np.moveaxis(out, -1, axis)
+    inner = np.s_[..., 2 * k : n - 2 * k - 1]
+    out[inner] = defined & (b_nearer | a_nearer)
+    first_front[inner] = defined & a_nearer & ~b_nearer
+    second_front[inner] = defined & b_nearer & ~a_nearer
+    return np.moveaxis(out, -1, axis), np.moveaxis(first_front, -1, axis), np.moveaxis(second_front, -1, axis)
 
 
 def _merge_regions(
@@ -901,7 +929,7 @@ def _merge_regions(
 
     # Boundary statistics per adjacent pair: pixel pairs, of which on a jump, of which concave;
     # and each region's whole outline (pairs with any other label, the background included).
-    codes, n_jump, n_geometric = [], [], []
+    codes, n_jump, n_geometric, n_low_front, n_high_front = [], [], [], [], []
     perimeter = np.zeros(count + 1)
     occluding = {axis: _occluding_steps(depth, labels, axis, params) for axis in (0, 1)}
     for axis, (first, second) in (
@@ -916,9 +944,17 @@ def _merge_regions(
         codes.append(low.astype(np.int64) * (count + 1) + high)
         jumped = jump[first] | jump[second]
         n_jump.append(jumped[across])
-        stepped = np.zeros_like(across)
-        stepped[across] = occluding[axis][across]
+        stepped, first_front, second_front = occluding[axis]
         n_geometric.append((jumped | concave[first] | concave[second] | stepped)[across])
+        # Which side is in front: from the few-pixel steps, or from the pixel pair at a jump.
+        d_first, d_second = depth[first], depth[second]
+        apart = np.maximum(params.depth_edge_abs, params.depth_edge_rel * np.maximum(d_first, d_second))
+        seen = (d_first > 0) & (d_second > 0)
+        first_front = first_front | (seen & (d_first + apart < d_second))
+        second_front = second_front | (seen & (d_second + apart < d_first))
+        first_low = la[across] < lb[across]
+        n_low_front.append(np.where(first_low, first_front[across], second_front[across]))
+        n_high_front.append(np.where(first_low, second_front[across], first_front[across]))
     codes_all = np.concatenate(codes)
     if codes_all.size == 0:
         return labels
@@ -926,11 +962,14 @@ def _merge_regions(
     totals = np.bincount(inverse).astype(np.float64)
     jumps = np.bincount(inverse, weights=np.concatenate(n_jump).astype(np.float64))
     geometric = np.bincount(inverse, weights=np.concatenate(n_geometric).astype(np.float64))
+    low_front = np.bincount(inverse, weights=np.concatenate(n_low_front).astype(np.float64))
+    high_front = np.bincount(inverse, weights=np.concatenate(n_high_front).astype(np.float64))
+    # adjacency[a][b] = (pairs, on a jump, geometric, where a is in front, where b is in front)
     adjacency: dict[int, dict[int, np.ndarray]] = {}
-    for code, stats in zip(unique.tolist(), np.stack([totals, jumps, geometric], axis=1)):
+    for code, stats in zip(unique.tolist(), np.stack([totals, jumps, geometric, low_front, high_front], axis=1)):
         a, b = divmod(code, count + 1)
         adjacency.setdefault(a, {})[b] = stats
-        adjacency.setdefault(b, {})[a] = stats
+        adjacency.setdefault(b, {})[a] = stats[[0, 1, 2, 4, 3]]
 
     parent = np.arange(count + 1)
     version = np.zeros(count + 1, np.int64)
@@ -959,7 +998,7 @@ def _merge_regions(
 
     def priority(a: int, b: int) -> float | None:
         """Merge priority of two current regions (lower first), None if they must stay apart."""
-        total, jumped, geometric = adjacency[a][b]
+        total, jumped, geometric, a_front, b_front = adjacency[a][b]
         jump_fraction = jumped / total
         cut = geometric / total > params.geometric_boundary
         distance = float(colour_distance(rgb_sum[a] / area[a], rgb_sum[b] / area[b]))
@@ -978,6 +1017,15 @@ def _merge_regions(
                 return -1e6 + area[small] + distance - total / 10.0
         if not cut and distance < params.colour_merge:
             return distance
+        if (
+            cut
+            and max(a_front, b_front) > 2 * min(a_front, b_front)
+            and distance < params.seen_into_colour_merge
+            and union_solidity(a, b) >= params.seen_into_solidity
+        ):
+            # Seen into: the inside of a bowl or a cup lies behind its front wall, across the
+            # rim, and is of its colour; together the two make one convex silhouette.
+            return params.colour_merge + distance
         if not cut and union_solidity(a, b) >= params.convex_merge_solidity:
             # Print, labels and the faces of one box differ in colour but join without a step
             # or a concave crease, and together they still make one compact silhouette; two
@@ -1014,13 +1062,9 @@ def _merge_regions(
         for c, stats in adjacency.pop(b).items():
             if c == a:
                 continue
-            del adjacency[c][b]
-            if c in adjacency[a]:
-                combined = adjacency[a][c] + stats
-            else:
-                combined = stats.copy()
-            adjacency[a][c] = combined
-            adjacency[c][a] = combined
+            towards_b = adjacency[c].pop(b)
+            adjacency[a][c] = adjacency[a][c] + stats if c in adjacency[a] else stats.copy()
+            adjacency[c][a] = adjacency[c][a] + towards_b if a in adjacency[c] else towards_b.copy()
         del adjacency[a][b]
         for c in list(adjacency[a]):
             push(a, c)
@@ -1136,13 +1180,13 @@ def _drop_weak_regions(
     *,
     min_pixels: int,
 ) -> np.ndarray:
-    """Relabel 1..K keeping regions with at least ``min_pixels`` that stand mostly over the table
+    """Relabel 1..K keeping regions with at least ``min_pixels`` that stand over the table
+    (``min_over_table`` of them)
     and rise ``min_object_height`` above it (flat specks of table noise do not) or, flat,
     mostly differ from the table's colour (twice the pixels needed: colour alone is weaker
     evidence). A region touching ``image_edge`` (``(H, W)`` bool, the image's outer pixels)
-    is dropped when it is flat, when its lower standing points (the lowest quarter) float
-    ``floating_height`` above the table, when it reaches the height limit, or when a tenth of it
-    lies beyond the table's extent."""
+    is dropped when it barely rises above the table, when it reaches the height limit, or when
+    a tenth of it lies beyond the table's extent."""
     count = int(labels.max())
     if count == 0:
         return labels
@@ -1154,27 +1198,18 @@ def _drop_weak_regions(
         coloured = np.bincount(labels.ravel(), weights=unlike_table.ravel().astype(np.float64), minlength=count + 1)
         flat_object = (coloured >= 0.6 * area) & (area >= 2 * min_pixels)
         over = np.bincount(labels.ravel(), weights=within_table.ravel().astype(np.float64), minlength=count + 1)
-        keep &= (tall | flat_object) & (over >= 0.5 * area)
-        # Cut by the image's edge and held above the table (a robot's gripper, a shelf, a
-        # person's arm): nothing in view carries it, so it is not on the table.
+        keep &= (tall | flat_object) & (over >= params.min_over_table * area)
+        # Cut by the image's edge, a region is often what lies around the workspace: the
+        # benches around a mat, a shelf or wall behind the table, a robot's gripper.
         at_edge = np.bincount(labels.ravel(), weights=image_edge.ravel().astype(np.float64), minlength=count + 1) > 0
         for label in np.nonzero(keep & at_edge)[0]:
-            # Its standing part: the mask also holds table-height pixels (outline, shadow).
-            own = (labels == label) & (height > params.min_height)
-            if not own.any():
-                keep[label] = False
-                continue
-            low, top = np.percentile(height[own], [25, 95])
-            # Cut by the height limit too, it goes on above the workspace (a wall, a person);
-            # partly beyond the table's extent, it is what stands behind the table.
+            standing = height[(labels == label) & (height > params.min_height)]
+            top = np.percentile(standing, 95) if standing.size else 0.0
             if (
-                not tall[label]
-                or low > params.floating_height
-                or top > 0.9 * params.max_height
-                or over[label] < 0.9 * area[label]
+                top < 2 * params.min_object_height  # flat: the table's own texture, a bench
+                or top > 0.9 * params.max_height  # goes on above the workspace: a wall, a person
+                or over[label] < 0.9 * area[label]  # partly beyond the table's extent
             ):
-                # A flat region at the image's edge is the table's own texture or what lies
-                # beyond it, seen at the table's height; a flat object lies on the table.
                 keep[label] = False
     relabel = np.zeros(count + 1, np.int32)
     relabel[keep] = np.arange(1, keep.sum() + 1, dtype=np.int32)

@@ -26,8 +26,8 @@ CAMERA = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, hei
 class Primitive:
     """One object resting on the table (world frame: table top z = 0, z up, metres)."""
 
-    kind: str  # "box" | "cylinder" | "sphere"
-    size: tuple[float, ...]  # box (dx, dy, dz); cylinder (radius, height); sphere (radius,)
+    kind: str  # "box" | "cylinder" | "sphere" | "bowl"
+    size: tuple[float, ...]  # box (dx, dy, dz); cylinder and bowl (radius, height); sphere (radius,)
     xy: tuple[float, float]
     colour: tuple[int, int, int]
     colour_name: str
@@ -40,6 +40,17 @@ class Primitive:
         elif self.kind == "cylinder":
             mesh = trimesh.creation.cylinder(radius=self.size[0], height=self.size[1], sections=64)
             lift = self.size[1] / 2
+        elif self.kind == "bowl":
+            # A bowl of radius r and height h: a 4 mm wall on a 15 mm foot, its profile swept round z.
+            radius, height = self.size
+            wall = 0.004
+            t = np.linspace(0.0, 1.0, 12)
+            outer = np.column_stack([0.45 * radius + 0.55 * radius * t, height * t**1.5])
+            inner = np.column_stack([outer[::-1, 0] - wall, np.maximum(outer[::-1, 1], 0.015)])
+            inner[-1, 0] = 0.0
+            profile = np.vstack([[[0.0, 0.0]], outer, inner])
+            mesh = trimesh.creation.revolve(profile, sections=64)
+            lift = 0.0
         elif self.kind == "sphere":
             mesh = trimesh.creation.icosphere(subdivisions=4, radius=self.size[0])
             lift = self.size[0]

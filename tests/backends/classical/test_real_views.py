@@ -1,6 +1,6 @@
 """The tabletop analysis on what real views hold and the generated scenes did not: a table
-standing on the floor, large frames, printed objects, and depth edges a sensor smoothed into
-ramps."""
+standing on the floor, large frames, printed objects, bowls seen into, and depth edges a
+sensor smoothed into ramps."""
 
 from __future__ import annotations
 
@@ -92,6 +92,17 @@ def test_a_printed_box_is_one_object():
     assert analysis.objects[0].mask.sum() >= 1.5 * scene.masks[0].sum()
 
 
+def test_a_bowl_seen_into_is_one_object():
+    """Its front wall hides the inside's lower part across the rim: a depth step within one object."""
+    bowl = Primitive("bowl", (0.08, 0.06), (0.05, 0.1), (220, 180, 40), "yellow")
+    scene = render([bowl], np.random.default_rng(0), eye=(0.0, -0.45, 0.35))
+    analysis = analyze_tabletop(scene.frame)
+    assert len(analysis.objects) == 1
+    assert best_iou(analysis.objects, scene.masks[0]) >= 0.9
+    # Without the seen-into merge the front wall is an object of its own.
+    assert len(analyze_tabletop(scene.frame, TabletopParams(seen_into_solidity=1.5)).objects) == 2
+
+
 def test_a_smoothed_depth_step_is_occluding_and_a_convex_crease_is_not():
     width = 40
     u = np.arange(width, dtype=np.float32)
@@ -104,6 +115,8 @@ def test_a_smoothed_depth_step_is_occluding_and_a_convex_crease_is_not():
     slope = (0.70 + 0.002 * u).astype(np.float32)
     params = TabletopParams()
     for depth, expected in ((ramp, True), (crease, False), (slope, False)):
-        steps = _occluding_steps(np.repeat(depth[None], 5, axis=0), labels, 1, params)
+        steps, first_front, second_front = _occluding_steps(np.repeat(depth[None], 5, axis=0), labels, 1, params)
         assert steps[:, 19].all() == expected
         assert not steps[:, :15].any() and not steps[:, 24:].any()
+        # At the ramp the near side (the first) is in front; elsewhere nobody is.
+        assert first_front[:, 19].all() == expected and not second_front.any()

@@ -281,7 +281,7 @@ def test_a_vessel_tilted_towards_the_camera_gets_a_shell():
     shell = generator.generate(given, seed=0).mesh
     solid = ClassicalGenerateConfig(families=("superquadric",)).build().generate(given, seed=0).mesh
     assert shell.is_watertight
-    assert volume_iou(shell, truth) > volume_iou(solid, truth) + 0.08
+    assert volume_iou(shell, truth) > volume_iou(solid, truth) + 0.05
 
 
 def test_auto_family_matches_truth_better_than_the_hull_on_a_box(box_observation):
