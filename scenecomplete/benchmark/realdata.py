@@ -56,8 +56,10 @@ TABLE_BAND = (0.01, 0.40)
 """Metres above the table plane that the table-band reference takes as object points."""
 TABLE_INLIER_DISTANCE = 0.01
 """Metres from the plane within which a pixel counts as the table's own surface."""
-TABLE_MARGIN = 0.02
-"""Metres the table's footprint hull is grown by before testing "over the table"."""
+TABLE_MARGIN = -0.01
+"""Metres the table's footprint hull is grown by before testing "over the table" (negative:
+shrunk, so that a curtain or wall hanging at the table's edge, whose drop lies on the hull's
+boundary, is not taken for objects)."""
 MAX_REFERENCE_POINTS = 20_000
 """Reference points kept per frame (a fixed random subset; a share of 20k has a standard error
 under 0.4 %), so a 1280x720 frame of many pieces stays cheap to score."""

@@ -100,9 +100,11 @@ def test_table_band_keeps_points_above_the_table_and_over_it():
     band = table_band_mask(depth, CAMERA, plane)
     assert band[40:50, 20:30].all()
     assert band.sum() == 100  # the object only: not the box beyond the edge, not the high point
-    # The footprint's margin: an object just past the table's edge is still over it.
+    # The footprint is shrunk by its margin: a curtain hanging at the table's edge is not an
+    # object point, and with a positive margin it would be.
     depth[60:65, 60:62] = 0.95
-    assert table_band_mask(depth, CAMERA, plane)[60:65, 60:62].all()
+    assert not table_band_mask(depth, CAMERA, plane)[60:65, 60:62].any()
+    assert table_band_mask(depth, CAMERA, plane, margin=0.02)[60:65, 60:62].all()
 
 
 def test_bars_pass_and_fail():
