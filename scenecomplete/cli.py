@@ -11,7 +11,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from scenecomplete.errors import SceneCompleteError
+from scenecomplete.errors import BudgetExceeded, SceneCompleteError
 
 app = typer.Typer(
     name="scenecomplete",
@@ -86,13 +86,17 @@ def run(
     scene: Annotated[Optional[list[str]], typer.Option(help="Only these scene ids (repeatable).")] = None,
     layout: Annotated[Optional[str], typer.Option(help="Reader to use; detected if omitted.")] = None,
     config: Annotated[Optional[str], typer.Option(help="YAML file of per-stage backend settings.")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one setting: stage.field=value.")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option(
+        "--set", help="Override one setting: stage.field=value, or a frame limit: frame_budget_s=600, max_objects=60."
+    )] = None,
     workers: Annotated[int, typer.Option(help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
 ) -> None:
     """Reconstruct every frame of INPUT in this process (no Prefect server needed).
 
     Each scene's result lands under OUT/scenes/<scene_id>/: scene.glb, objects/*.ply,
-    poses.json, preview.png and manifest.json (written last).
+    poses.json, preview.png and manifest.json (written last). A frame that runs past
+    frame_budget_s (default 300 s) or segments into more than max_objects (default 40) fails
+    with a failed manifest saying why; the others go on.
     """
     from rich.progress import Progress
 
@@ -115,7 +119,9 @@ def run(
                     manifest = reconstruct_frame(reader.read(scene_id).frame, pipeline, store, workers=workers)
                 except SceneCompleteError as error:
                     failed += 1
-                    console.print(f"[red]scene {scene_id} failed:[/] {error}")
+                    # A budget's message already names the scene; one unwrapped line stays greppable.
+                    reason = error.problem if isinstance(error, BudgetExceeded) else error
+                    console.print(f"[red]scene {scene_id} failed:[/] {reason}", soft_wrap=True)
                 else:
                     note = f" — {manifest.message}" if manifest.message else ""
                     stdout.print(f"{scene_id}: {manifest.status.value}, {len(manifest.objects)} object(s) → "
@@ -139,12 +145,16 @@ def benchmark(
     workers: Annotated[int, typer.Option(help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
     split: Annotated[str, typer.Option(help="Generated set without --dataset: test (20 scenes) or dev (40, for tuning).")] = "test",
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one pipeline setting: stage.field=value.")] = None,
+    appearance: Annotated[str, typer.Option(help="Generated set's objects: flat (one colour each) or printed (labels, text, caps).")] = "flat",
+    camera: Annotated[str, typer.Option(help="Generated set's views: oblique, or varied (also top-down and table-edge views with the floor).")] = "oblique",
 ) -> None:
     """Score methods on a benchmark set: MIoU, CD, MMD-EMD, GC, per object and per category.
 
     Writes OUT/report.md (the paper's table and the ratios to PartialDecomp), summary.json,
     scenes/*.json, plots and previews/. The generated sets are built once under the user cache;
-    tune on ``--split dev`` and report ``--split test``.
+    tune on ``--split dev`` and report ``--split test``. ``--appearance printed`` and
+    ``--camera varied`` build (and cache under their own names) sets that look more like real
+    frames; see docs/benchmark.md.
 
     A --dataset in the upstream layout (real frames, no ground-truth meshes) runs the real-data
     benchmark instead: the pipeline only, scored against each frame's own depth (pieces against
@@ -161,6 +171,14 @@ def benchmark(
 
     if split not in SPLITS:
         raise typer.BadParameter(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+    from scenecomplete.benchmark.scenes import APPEARANCES, CAMERAS
+
+    if appearance not in APPEARANCES:
+        raise typer.BadParameter(f"--appearance must be one of {', '.join(APPEARANCES)}, got {appearance!r}")
+    if camera not in CAMERAS:
+        raise typer.BadParameter(f"--camera must be one of {', '.join(CAMERAS)}, got {camera!r}")
+    if dataset is not None and (appearance, camera) != ("flat", "oblique"):
+        raise typer.BadParameter("--appearance and --camera choose a generated set; they do not apply to --dataset")
     try:
         if dataset is not None and _is_real(dataset):
             if method and set(method) != {"pipeline"}:
@@ -181,7 +199,7 @@ def benchmark(
 
             summary = run_benchmark(Path(out), dataset_url=dataset, methods=methods, profile=profile, seeds=seeds,
                                     limit=limit, progress=advance, workers=workers, split=split,
-                                    overrides=_parse_overrides(set_ or []))
+                                    overrides=_parse_overrides(set_ or []), appearance=appearance, camera=camera)
     except SceneCompleteError as error:
         _fail(error)
     out_table = Table(title=f"{summary['scenes']} scene(s) — {out}/report.md")

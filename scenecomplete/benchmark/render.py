@@ -3,9 +3,11 @@
 One ray per pixel centre from the camera origin gives the exact depth (the hit's z in the camera
 frame), the first surface hit (its instance), the surface normal and the hit point. Amodal masks
 come from casting each object alone, only inside its projected bounding box. The colour image is
-flat Lambertian shading of a distinct base colour per object under one directional light plus
-ambient light; the table is grey with a procedural wood-like texture, so image-space methods
-see a realistic, not perfectly uniform, background.
+Lambertian shading under one directional light plus ambient light of a distinct base colour per
+object, or of a per-point albedo (printed objects,
+:class:`~scenecomplete.benchmark.appearance.PrintedTexture`); the table is grey with a
+procedural wood-like texture, so image-space methods see a realistic, not perfectly uniform,
+background, and an optional floor below it is tiled.
 
 Conventions: OpenCV camera frame (x right, y down, z forward), metres, ``camera_to_world`` is the
 4x4 transform of camera-frame points into the world frame.
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import trimesh
@@ -26,6 +29,8 @@ NO_SURFACE = -2
 """Instance id of pixels that see nothing."""
 TABLE = -1
 """Instance id of pixels that see the table."""
+FLOOR = -3
+"""Instance id of pixels that see the floor (background, like :data:`NO_SURFACE`)."""
 
 PALETTE: dict[str, tuple[int, int, int]] = {
     "red": (200, 30, 35),
@@ -85,7 +90,7 @@ class RayHits:
 
     Attributes:
         depth: ``(H, W)`` float32 metres along the optical axis, 0 where nothing was hit.
-        instance: ``(H, W)`` int16: object index, :data:`TABLE` or :data:`NO_SURFACE`.
+        instance: ``(H, W)`` int16: object index, :data:`TABLE`, :data:`FLOOR` or :data:`NO_SURFACE`.
         normals: ``(H, W, 3)`` float32 unit normals in the camera frame, facing the camera,
             interpolated from vertex normals on objects; 0 where nothing was hit.
         points_world: ``(H, W, 3)`` float64 hit points in the world frame (NaN where no hit).
@@ -103,6 +108,7 @@ class SceneRaycaster:
     Args:
         object_meshes_world: each object's closed mesh placed in the world frame (metres).
         table_mesh_world: the table's mesh in the world frame, or None for no table.
+        floor_mesh_world: the floor's mesh in the world frame, or None for no floor.
         corner_normals_world: each object's :func:`corner_normals` in the world frame, where
             the caller has them cached; computed here otherwise.
     """
@@ -112,6 +118,7 @@ class SceneRaycaster:
         object_meshes_world: Sequence[trimesh.Trimesh],
         table_mesh_world: trimesh.Trimesh | None = None,
         corner_normals_world: Sequence[np.ndarray] | None = None,
+        floor_mesh_world: trimesh.Trimesh | None = None,
     ) -> None:
         o3d = _o3d()
         self._meshes = [m for m in object_meshes_world]
@@ -123,6 +130,9 @@ class SceneRaycaster:
         if table_mesh_world is not None:
             geometry_id = self._scene.add_triangles(*_mesh_tensors(table_mesh_world))
             self._geometry_to_instance[int(geometry_id)] = TABLE
+        if floor_mesh_world is not None:
+            geometry_id = self._scene.add_triangles(*_mesh_tensors(floor_mesh_world))
+            self._geometry_to_instance[int(geometry_id)] = FLOOR
         self._table = table_mesh_world
         self._alone: list = [None] * len(self._meshes)
         if corner_normals_world is None:
@@ -263,6 +273,52 @@ def table_texture(points_world: np.ndarray, seed: int = 0, footprint_m: np.ndarr
     return np.clip(albedo, 0.0, 1.0)
 
 
+def floor_texture(points_world: np.ndarray, seed: int = 0, footprint_m: np.ndarray | float = 0.0) -> np.ndarray:
+    """A darker, tiled albedo in ``[0, 1]`` for floor points, so the floor beyond a table's edge
+    reads as a different surface.
+
+    Args:
+        points_world: ``(..., 3)`` points on the floor, metres (only x and y are used).
+        seed: picks the tiles' offset and their brightness.
+        footprint_m: ``(...)`` or scalar pixel size on the floor; grout lines the pixel cannot
+            resolve fade to their average darkening (as in :func:`table_texture`).
+
+    Returns:
+        ``(...,)`` float64 albedo around 0.33.
+    """
+    rng = np.random.default_rng(seed)
+    offset = rng.uniform(0.0, 0.5, size=2)
+    tile_m, grout_m = 0.5, 0.006
+    x, y = points_world[..., 0] + offset[0], points_world[..., 1] + offset[1]
+    ix, iy = np.floor(x / tile_m), np.floor(y / tile_m)
+    # Per-tile brightness from the tile index through the usual shader sine hash (cheap, stateless).
+    tile = np.mod(np.sin(ix * 12.9898 + iy * 78.233 + seed % 1000) * 43758.5453, 1.0)
+    fx, fy = np.mod(x, tile_m) / tile_m, np.mod(y, tile_m) / tile_m
+    half_grout = 0.5 * grout_m / tile_m
+    grout = (np.minimum(fx, 1.0 - fx) < half_grout) | (np.minimum(fy, 1.0 - fy) < half_grout)
+    resolved = np.exp(-2.0 * (np.pi * 0.5 * np.asarray(footprint_m, dtype=np.float64) / grout_m) ** 2)
+    grout_fraction = 2.0 * grout_m / tile_m
+    albedo = 0.30 + 0.06 * tile - 0.12 * (resolved * grout + (1.0 - resolved) * grout_fraction)
+    return np.clip(albedo, 0.0, 1.0)
+
+
+class SurfaceAlbedo(Protocol):
+    """A per-point object colour (:class:`~scenecomplete.benchmark.appearance.PrintedTexture`)."""
+
+    def albedo(self, points_world: np.ndarray) -> np.ndarray:
+        """``(K, 3)`` float albedo, 0-255, at ``(K, 3)`` world points (metres)."""
+        ...
+
+
+def _footprint(hits: RayHits, intrinsics: CameraIntrinsics, where: np.ndarray) -> np.ndarray:
+    """``(K,)`` pixel size on the surface at ``where``: range / focal length, stretched by the
+    viewing angle."""
+    rays = pixel_rays(intrinsics)[where]
+    ray_length = np.linalg.norm(rays, axis=1)
+    cosine = np.abs(np.sum(rays * hits.normals[where], axis=1)) / ray_length
+    return hits.depth[where] * ray_length / intrinsics.fx / np.maximum(cosine, 0.05)
+
+
 def shade(
     hits: RayHits,
     object_colours: Sequence[tuple[int, int, int]],
@@ -271,6 +327,7 @@ def shade(
     ambient: float = 0.35,
     table_seed: int = 0,
     background_rgb: tuple[int, int, int] = (70, 70, 75),
+    object_textures: Sequence[SurfaceAlbedo | None] | None = None,
 ) -> np.ndarray:
     """``(H, W, 3)`` uint8 Lambertian image of the hits.
 
@@ -281,8 +338,10 @@ def shade(
         light_direction_camera: direction *towards* the light in the camera frame (normalised
             here); the default light is above and slightly left of the camera.
         ambient: fraction of the base colour seen with no direct light.
-        table_seed: see :func:`table_texture`.
+        table_seed: see :func:`table_texture` (the floor's :func:`floor_texture` too).
         background_rgb: colour of pixels that see nothing.
+        object_textures: per object index, a per-point albedo replacing its flat colour, or
+            None (flat); None for all flat.
     """
     light = np.asarray(light_direction_camera, dtype=np.float64)
     light = light / np.linalg.norm(light)
@@ -292,17 +351,24 @@ def shade(
     image[:] = np.asarray(background_rgb, dtype=np.float64)
     on_table = hits.instance == TABLE
     if on_table.any():
-        # Pixel size on the table: range / focal length, stretched by the viewing angle.
-        rays = pixel_rays(intrinsics)[on_table]
-        ray_length = np.linalg.norm(rays, axis=1)
-        cosine = np.abs(np.sum(rays * hits.normals[on_table], axis=1)) / ray_length
-        footprint = hits.depth[on_table] * ray_length / intrinsics.fx / np.maximum(cosine, 0.05)
+        footprint = _footprint(hits, intrinsics, on_table)
         albedo = table_texture(hits.points_world[on_table], seed=table_seed, footprint_m=footprint)
         image[on_table] = (albedo * intensity[on_table] * 255.0)[:, None] * np.array([1.0, 0.98, 0.95])
-    for index, colour in enumerate(object_colours):
+    on_floor = hits.instance == FLOOR
+    if on_floor.any():
+        albedo = floor_texture(hits.points_world[on_floor], seed=table_seed, footprint_m=_footprint(hits, intrinsics, on_floor))
+        image[on_floor] = (albedo * intensity[on_floor] * 255.0)[:, None] * np.array([0.95, 0.97, 1.0])
+    textures = list(object_textures) if object_textures is not None else [None] * len(object_colours)
+    if len(textures) != len(object_colours):
+        raise ValueError(f"{len(textures)} textures for {len(object_colours)} objects")
+    for index, (colour, texture) in enumerate(zip(object_colours, textures)):
         where = hits.instance == index
-        if where.any():
+        if not where.any():
+            continue
+        if texture is None:
             image[where] = intensity[where][:, None] * np.asarray(colour, dtype=np.float64)[None, :]
+        else:
+            image[where] = intensity[where][:, None] * texture.albedo(hits.points_world[where])
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
 
 
@@ -314,7 +380,7 @@ class RenderedView:
         rgb: ``(H, W, 3)`` uint8.
         depth: ``(H, W)`` float32 exact depth in metres, 0 where nothing is hit.
         normals: ``(H, W, 3)`` float32 camera-frame unit normals facing the camera, 0 where no hit.
-        instance: ``(H, W)`` int16 object index, :data:`TABLE` or :data:`NO_SURFACE`.
+        instance: ``(H, W)`` int16 object index, :data:`TABLE`, :data:`FLOOR` or :data:`NO_SURFACE`.
         visible_masks: ``(N, H, W)`` bool, where each object is the first surface hit.
         amodal_masks: ``(N, H, W)`` bool, each object's silhouette ignoring occluders.
         visible_fractions: ``(N,)`` visible / amodal pixel counts (0 for an object out of view).
@@ -344,6 +410,7 @@ def render_scene(
     light_direction_camera: np.ndarray = (-0.3, -0.6, -1.0),
     ambient: float = 0.35,
     table_seed: int = 0,
+    object_textures: Sequence[SurfaceAlbedo | None] | None = None,
 ) -> RenderedView:
     """Render the raycaster's scene from ``camera_to_world``: colour, exact depth, masks.
 
@@ -352,12 +419,12 @@ def render_scene(
         camera_to_world: ``(4, 4)`` camera pose (OpenCV camera frame).
         intrinsics: the camera.
         object_colours: base RGB per object index.
-        light_direction_camera, ambient, table_seed: see :func:`shade`.
+        light_direction_camera, ambient, table_seed, object_textures: see :func:`shade`.
     """
     if len(object_colours) != raycaster.object_count:
         raise ValueError(f"{len(object_colours)} colours for {raycaster.object_count} objects")
     hits = raycaster.cast(camera_to_world, intrinsics)
-    rgb = shade(hits, object_colours, intrinsics, light_direction_camera, ambient, table_seed)
+    rgb = shade(hits, object_colours, intrinsics, light_direction_camera, ambient, table_seed, object_textures=object_textures)
     count = raycaster.object_count
     visible = hits.instance[None, :, :] == np.arange(count, dtype=np.int16)[:, None, None]
     amodal = raycaster.amodal_masks(camera_to_world, intrinsics)

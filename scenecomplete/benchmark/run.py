@@ -26,6 +26,7 @@ from scenecomplete.benchmark.baselines import (
 )
 from scenecomplete.datasets import open_dataset
 from scenecomplete.datasets.io import join_url
+from scenecomplete.errors import ConfigError
 from scenecomplete.evaluation import MetricsConfig, scene_metrics
 from scenecomplete.evaluation.matching import match_by_masks
 from scenecomplete.evaluation.volume import object_iou
@@ -41,28 +42,53 @@ default (test) set's numbers are not tuned on."""
 SPLITS = ("test", "dev")
 
 
-def default_set_root(split: str = "test") -> Path:
+def default_set_root(split: str = "test", appearance: str = "flat", camera: str = "oblique") -> Path:
+    """Where the generated set of ``split`` is cached. The default look keeps its historical
+    name (``default-v2``, ``dev-v2``); any other look appends itself (``dev-v2-printed-varied``),
+    so it can never overwrite, or be mistaken for, the set today's figures were measured on."""
+    from scenecomplete.benchmark.scenes import APPEARANCES, CAMERAS
+
     base = Path(os.environ.get("SCENECOMPLETE_CACHE", Path.home() / ".cache" / "scenecomplete"))
     if split not in SPLITS:
         raise ValueError(f"unknown benchmark split {split!r} (known: {', '.join(SPLITS)})")
+    if appearance not in APPEARANCES:
+        raise ConfigError(f"unknown appearance {appearance!r} (known: {', '.join(APPEARANCES)})")
+    if camera not in CAMERAS:
+        raise ConfigError(f"unknown camera {camera!r} (known: {', '.join(CAMERAS)})")
     name = f"default-{DEFAULT_SET_VERSION}" if split == "test" else f"dev-{DEFAULT_SET_VERSION}"
+    if appearance != "flat":
+        name += f"-{appearance}"
+    if camera != "oblique":
+        name += f"-{camera}"
     return base / "benchmark" / name
 
 
-def ensure_default_set(root: Path | None = None, seeds: Sequence[int] | None = None, *, split: str = "test") -> Path:
+def ensure_default_set(
+    root: Path | None = None,
+    seeds: Sequence[int] | None = None,
+    *,
+    split: str = "test",
+    appearance: str = "flat",
+    camera: str = "oblique",
+) -> Path:
     """Write a generated benchmark set once (``split`` "test": the default 20 scenes; "dev":
-    the 40 development scenes); a marker written last says it is complete."""
-    from scenecomplete.benchmark.scenes import DEFAULT_SEEDS, write_benchmark_set
+    the 40 development scenes) with the given object ``appearance`` and ``camera`` (see
+    :class:`~scenecomplete.benchmark.scenes.SceneConfig`); a marker written last says it is
+    complete."""
+    from scenecomplete.benchmark.scenes import DEFAULT_SEEDS, SceneConfig, write_benchmark_set
 
     if seeds is None and split == "dev":
         seeds = DEV_SEEDS
-    root = root or default_set_root(split)
+    root = root or default_set_root(split, appearance, camera)
     marker = root / "COMPLETE.json"
     if marker.exists():
         return root
     root.mkdir(parents=True, exist_ok=True)
-    summaries = write_benchmark_set(str(root), seeds=tuple(seeds or DEFAULT_SEEDS))
-    marker.write_text(json.dumps({"version": DEFAULT_SET_VERSION, "scenes": len(summaries)}))
+    config = SceneConfig(appearance=appearance, camera=camera)  # type: ignore[arg-type]
+    summaries = write_benchmark_set(str(root), seeds=tuple(seeds or DEFAULT_SEEDS), config=config)
+    marker.write_text(
+        json.dumps({"version": DEFAULT_SET_VERSION, "scenes": len(summaries), "appearance": appearance, "camera": camera})
+    )
     return root
 
 
@@ -167,11 +193,15 @@ def run_benchmark(
     workers: int = 1,
     split: str = "test",
     overrides: dict[str, Any] | None = None,
+    appearance: str = "flat",
+    camera: str = "oblique",
 ) -> dict[str, Any]:
     """Score ``methods`` on every frame; write results under ``out_dir``; return the aggregate.
 
-    Without ``dataset_url`` the generated set of ``split`` is used. ``overrides`` are the
-    pipeline method's ``stage.field`` settings (as ``scenecomplete run --set``).
+    Without ``dataset_url`` the generated set of ``split``, ``appearance`` and ``camera`` is
+    used (:func:`ensure_default_set`); with one, those two must keep their defaults, since they
+    describe a set this run would generate. ``overrides`` are the pipeline method's
+    ``stage.field`` settings (as ``scenecomplete run --set``).
     """
     from scenecomplete.benchmark import report
 
@@ -179,7 +209,10 @@ def run_benchmark(
     (out_dir / "scenes").mkdir(parents=True, exist_ok=True)
     # The configuration first: a bad setting fails before minutes of building a set.
     pipeline = PipelineMethod(out_dir, profile, seeds, overrides, workers=workers) if "pipeline" in methods else None
-    dataset_url = dataset_url or str(ensure_default_set(split=split))
+    generated = dataset_url is None
+    if not generated and (appearance, camera) != ("flat", "oblique"):
+        raise ConfigError(f"appearance and camera choose a generated set; {dataset_url} is given")
+    dataset_url = dataset_url or str(ensure_default_set(split=split, appearance=appearance, camera=camera))
     reader = open_dataset(dataset_url, layout)
     scene_ids = reader.scene_ids()[: limit or None]
     metrics = metrics or MetricsConfig()
@@ -201,6 +234,8 @@ def run_benchmark(
         profile=profile if pipeline else None,
         seeds=seeds if pipeline else None,
         workers=workers if pipeline else None,
+        appearance=appearance if generated else None,
+        camera=camera if generated else None,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     )
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))

@@ -40,14 +40,22 @@
    is redrawn (up to three layouts, derived seeds; the one whose least visible object is
    most visible is kept). Intrinsics are the D435 colour camera's at
    640x480 (``fx = fy = 615``, principal point at the centre), scaled for other resolutions
-   (1280x720: ``fx = 922.5``).
+   (1280x720: ``fx = 922.5``). With :attr:`SceneConfig.camera` ``"varied"`` each scene first
+   draws its kind of view: this oblique one, a near top-down one (elevation 70-90 degrees), or
+   a *table-edge* view, low (25-45 degrees) and looking across the clutter at the table's edge
+   a few centimetres beyond it, with the floor 0.7 m below in view; a floor is rendered and
+   the table is moved (not resized) so that its edge lies there, the azimuths tried stay within
+   30 degrees of head-on to it, and the same bounding-sphere fit keeps the objects in view.
 4. **Rendering** (:mod:`scenecomplete.benchmark.render`): exact depth, instance ids, visible and
-   amodal masks, normals, and a shaded colour image with one named colour per object.
+   amodal masks, normals, and a shaded colour image with one named colour per object, or, with
+   :attr:`SceneConfig.appearance` ``"printed"``, that colour overprinted with seeded labels,
+   stripes, text and cap colours (:mod:`scenecomplete.benchmark.appearance`).
 5. **Sensor noise** (:mod:`scenecomplete.benchmark.noise`) on the depth, and mild Gaussian
    noise on the colour image.
 
 Every random draw comes from generators seeded by ``(seed, stage)``, so changing the camera or
-noise settings does not move the objects.
+noise settings does not move the objects, and the appearance (its own stage) changes colours
+only: masks, poses and depth are the same for ``"flat"`` and ``"printed"``.
 
 Measured (2-core VM shared with other jobs, load average 3-6; mesh cache warm): 640x480 with 5
 objects takes 1.6-2.2 s per scene on average (placement ~1.0 s, camera choice 0.15-0.3 s,
@@ -68,11 +76,12 @@ import math
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import trimesh
 
+from scenecomplete.benchmark.appearance import printed_texture
 from scenecomplete.benchmark.noise import DepthNoiseParams, apply_depth_noise
 from scenecomplete.benchmark.render import (
     PALETTE,
@@ -90,6 +99,7 @@ from scenecomplete.benchmark.ycb import (
     ycb_object_names,
     ycb_stable_poses,
 )
+from scenecomplete.errors import ConfigError
 from scenecomplete.model import (
     CameraIntrinsics,
     GroundTruth,
@@ -107,6 +117,13 @@ BENCHMARK_SIDECAR = "scenecomplete_benchmark.json"
 
 TABLE_ID = -1
 """``supported_by`` value meaning the table."""
+
+APPEARANCES = ("flat", "printed")
+"""Values of :attr:`SceneConfig.appearance`."""
+CAMERAS = ("oblique", "varied")
+"""Values of :attr:`SceneConfig.camera`."""
+VIEWS = ("oblique", "top_down", "table_edge")
+"""Kinds of view a ``"varied"`` camera draws from (:attr:`GeneratedScene.camera_view`)."""
 
 
 def d435_colour_intrinsics(width: int = 640, height: int = 480) -> CameraIntrinsics:
@@ -173,6 +190,25 @@ class SceneConfig:
     ``min_visible_fraction`` visible; the last is kept if none does."""
     view_margin: float = 1.08
     """The clutter's bounding sphere, enlarged by this factor, must fit in the field of view."""
+    camera: Literal["oblique", "varied"] = "oblique"
+    """"oblique": every view from ``camera_elevation_deg`` over a table filling the view;
+    "varied": each scene draws one of :data:`VIEWS` (``view_weights``) and a floor is rendered."""
+    view_weights: tuple[float, float, float] = (0.4, 0.3, 0.3)
+    """Chances of the oblique, top-down and table-edge views under ``camera="varied"``."""
+    top_down_elevation_deg: tuple[float, float] = (70.0, 90.0)
+    """Elevation range of top-down views."""
+    table_edge_elevation_deg: tuple[float, float] = (25.0, 45.0)
+    """Elevation range of table-edge views: low enough to look past the edge onto the floor."""
+    table_edge_margin_m: tuple[float, float] = (0.04, 0.15)
+    """How far the table's edge lies beyond the clutter's far end in table-edge views."""
+    table_edge_azimuth_deg: float = 30.0
+    """Table-edge views try azimuths up to this far either side of facing the edge head-on."""
+    floor_drop_m: float = 0.7
+    """Height of the table top above the floor (rendered under ``camera="varied"`` only)."""
+
+    appearance: Literal["flat", "printed"] = "flat"
+    """"flat": one named colour per object; "printed": that colour overprinted with seeded
+    labels, stripes, text and cap colours (:mod:`~scenecomplete.benchmark.appearance`)."""
 
     rgb_noise_sigma: float = 2.0
     """Standard deviation of additive colour noise, 8-bit levels."""
@@ -249,14 +285,18 @@ class GeneratedScene:
         look_at_world: ``(3,)`` the clutter centre the camera looks at.
         table_plane_camera: ``(4,)`` plane ``n . x + d = 0`` of the table top in the camera
             frame, ``n`` unit and pointing up (towards the camera side).
-        table_size_m: table top extent along world x and y.
+        table_size_m: table top extent along its own x and y.
         objects: the objects, in placement order.
         rgb: ``(H, W, 3)`` uint8 colour image (with colour noise).
         depth: ``(H, W)`` float32 metres as the simulated sensor returns it, 0 = no return.
         depth_exact: ``(H, W)`` float32 exact depth, 0 where no surface.
         normals: ``(H, W, 3)`` float32 camera-frame normals facing the camera, 0 where no surface.
-        instance: ``(H, W)`` int16 object index, -1 table, -2 nothing.
+        instance: ``(H, W)`` int16 object index, -1 table, -3 floor, -2 nothing.
         timings_s: seconds spent in ``placement``, ``camera``, ``render``, ``noise``.
+        camera_view: the kind of view, one of :data:`VIEWS`.
+        appearance: the object appearance, one of :data:`APPEARANCES`.
+        table_to_world: ``(4, 4)`` pose of the table top's centre (a yaw and a shift in the
+            plane ``z = 0``; identity unless a table-edge view moved it).
     """
 
     seed: int
@@ -275,6 +315,9 @@ class GeneratedScene:
     normals: np.ndarray
     instance: np.ndarray
     timings_s: dict[str, float]
+    camera_view: str = "oblique"
+    appearance: str = "flat"
+    table_to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     @property
     def scene_id(self) -> str:
@@ -326,6 +369,9 @@ class GeneratedScene:
             "look_at_world": self.look_at_world.tolist(),
             "table_plane_camera": self.table_plane_camera.tolist(),
             "table_size_m": list(self.table_size_m),
+            "table_to_world": self.table_to_world.tolist(),
+            "camera_view": self.camera_view,
+            "appearance": self.appearance,
             "objects": [
                 {
                     "name": obj.name,
@@ -870,11 +916,48 @@ def table_plane_in_camera(camera_to_world: np.ndarray) -> np.ndarray:
     return np.array([*normal, float(origin[2])])
 
 
-def _table_mesh(config: SceneConfig) -> trimesh.Trimesh:
+def _table_mesh(config: SceneConfig, table_to_world: np.ndarray | None = None) -> trimesh.Trimesh:
     sx, sy = config.table_size_m
     table = trimesh.creation.box(extents=(sx, sy, config.table_thickness_m))
     table.apply_translation((0.0, 0.0, -config.table_thickness_m / 2.0))
+    if table_to_world is not None:
+        table.apply_transform(table_to_world)
     return table
+
+
+def _floor_mesh(config: SceneConfig, centre_world: np.ndarray) -> trimesh.Trimesh:
+    """A 12 m square slab whose top is ``floor_drop_m`` below the table top: far enough that
+    every view that passes the table's edge ends on it."""
+    floor = trimesh.creation.box(extents=(12.0, 12.0, 0.02))
+    floor.apply_translation((float(centre_world[0]), float(centre_world[1]), -config.floor_drop_m - 0.01))
+    return floor
+
+
+def _view_kind(config: SceneConfig, seed: int) -> str:
+    """The scene's kind of view (one of :data:`VIEWS`); one draw per scene, not per layout, from
+    its own generator so the oblique camera's draws stay as they were."""
+    if config.camera == "oblique":
+        return "oblique"
+    weights = np.asarray(config.view_weights, dtype=np.float64)
+    return VIEWS[int(np.random.default_rng([seed, 5]).choice(len(VIEWS), p=weights / weights.sum()))]
+
+
+def _edge_table_pose(
+    vertices_world: np.ndarray, target: np.ndarray, azimuth_deg: float, config: SceneConfig, rng: np.random.Generator
+) -> np.ndarray:
+    """``(4, 4)`` table pose whose +x edge lies a margin beyond the clutter, seen from ``azimuth_deg``.
+
+    The camera at that azimuth looks along ``-(cos, sin)``; the table is turned so that its +x
+    side faces that way and shifted so its edge is ``table_edge_margin_m`` beyond the farthest
+    object vertex, and it stays centred across the view, so every object still stands on it.
+    """
+    away = math.radians(azimuth_deg) + math.pi
+    direction = np.array([math.cos(away), math.sin(away)])
+    reach = float(np.max((vertices_world[:, :2] - target[:2]) @ direction))
+    edge = reach + float(rng.uniform(*config.table_edge_margin_m))
+    pose = _yaw(away)
+    pose[:2, 3] = target[:2] + direction * (edge - config.table_size_m[0] / 2.0)
+    return pose
 
 
 # --------------------------------------------------------------------------------------------
@@ -892,7 +975,8 @@ def _choose_camera(
 
     Returns:
         ``(least_visible_fraction, raycaster, (camera_to_world, elevation_deg, azimuth_deg,
-        distance_m, target))``, the fraction measured on the low-resolution preview.
+        distance_m, target), (view, table_to_world))``, the fraction measured on the
+        low-resolution preview.
     """
     meshes_world, normals_world = [], []
     for name, transform, _ in placements:
@@ -900,7 +984,7 @@ def _choose_camera(
         mesh.apply_transform(transform)
         meshes_world.append(mesh)
         normals_world.append(_body(name).corner_normals @ transform[:3, :3].T)
-    raycaster = SceneRaycaster(meshes_world, _table_mesh(config), corner_normals_world=normals_world)
+    view = _view_kind(config, seed)
     rng = np.random.default_rng([seed, 1, attempt])
     all_vertices = np.concatenate([m.vertices for m in meshes_world])
     target = 0.5 * (all_vertices.min(axis=0) + all_vertices.max(axis=0))
@@ -910,14 +994,35 @@ def _choose_camera(
     )
     fit_distance = radius * config.view_margin / math.sin(half_fov)
     low_distance, high_distance = config.camera_distance_m
-    elevation = float(rng.uniform(*config.camera_elevation_deg))
+    elevation_range = {
+        "oblique": config.camera_elevation_deg,
+        "top_down": config.top_down_elevation_deg,
+        "table_edge": config.table_edge_elevation_deg,
+    }[view]
+    elevation = float(rng.uniform(*elevation_range))
     distance = float(rng.uniform(max(low_distance, min(fit_distance, high_distance)), high_distance))
     roll = float(rng.uniform(*config.camera_roll_deg))
     first_azimuth = float(rng.uniform(0.0, 360.0))
+    candidates = max(1, config.camera_candidates)
+    if view == "table_edge":
+        # A fan around facing the edge head-on: further round, the edge leaves the view.
+        spread = config.table_edge_azimuth_deg
+        offsets = np.linspace(-spread, spread, candidates) if candidates > 1 else np.zeros(1)
+        azimuths = [float(first_azimuth + offset) % 360.0 for offset in offsets]
+        table_to_world = _edge_table_pose(all_vertices, target, first_azimuth, config, rng)
+    else:
+        azimuths = [(first_azimuth + 360.0 * k / candidates) % 360.0 for k in range(candidates)]
+        table_to_world = np.eye(4)
+    floor = _floor_mesh(config, target) if config.camera == "varied" else None
+    raycaster = SceneRaycaster(
+        meshes_world,
+        _table_mesh(config, table_to_world if view == "table_edge" else None),
+        corner_normals_world=normals_world,
+        floor_mesh_world=floor,
+    )
     preview = intrinsics.scaled(min(1.0, 96.0 / intrinsics.width))
     best: tuple[tuple[bool, float, float], float] | None = None
-    for k in range(max(1, config.camera_candidates)):
-        azimuth = (first_azimuth + 360.0 * k / max(1, config.camera_candidates)) % 360.0
+    for azimuth in azimuths:
         pose = camera_on_sphere(target, elevation, azimuth, distance, roll)
         hits = raycaster.cast(pose, preview)
         visible = hits.instance[None] == np.arange(len(placements), dtype=np.int16)[:, None, None]
@@ -933,7 +1038,7 @@ def _choose_camera(
     assert best is not None
     (_, _, least), azimuth = best
     camera_to_world = camera_on_sphere(target, elevation, azimuth, distance, roll)
-    return least, raycaster, (camera_to_world, elevation, azimuth, distance, target)
+    return least, raycaster, (camera_to_world, elevation, azimuth, distance, target), (view, table_to_world)
 
 
 def generate_scene(
@@ -954,6 +1059,10 @@ def generate_scene(
         The scene; see :class:`GeneratedScene`.
     """
     config = config or SceneConfig()
+    if config.appearance not in APPEARANCES:
+        raise ConfigError(f"appearance must be one of {', '.join(APPEARANCES)}, got {config.appearance!r}")
+    if config.camera not in CAMERAS:
+        raise ConfigError(f"camera must be one of {', '.join(CAMERAS)}, got {config.camera!r}")
     width, height = resolution
     intrinsics = d435_colour_intrinsics(width, height)
     timings: dict[str, float] = {}
@@ -970,22 +1079,38 @@ def generate_scene(
         layout = place_objects(seed, n_objects, config, attempt)
         timings["placement"] += time.perf_counter() - started
         started = time.perf_counter()
-        least_visible, layout_raycaster, layout_camera = _choose_camera(layout, intrinsics, config, seed, attempt)
+        least_visible, layout_raycaster, layout_camera, layout_table = _choose_camera(
+            layout, intrinsics, config, seed, attempt
+        )
         timings["camera"] += time.perf_counter() - started
         if best_layout is None or least_visible > best_layout[0]:
-            best_layout = (least_visible, layout, layout_raycaster, layout_camera)
+            best_layout = (least_visible, layout, layout_raycaster, layout_camera, layout_table)
         if least_visible >= config.min_visible_fraction:
             break
     assert best_layout is not None
-    _, placements, raycaster, (camera_to_world, elevation, azimuth, distance, target) = best_layout
+    _, placements, raycaster, (camera_to_world, elevation, azimuth, distance, target), (view_kind, table_to_world) = (
+        best_layout
+    )
 
     started = time.perf_counter()
     colour_rng = np.random.default_rng([seed, 2])
     colour_names = list(PALETTE)
     picks = colour_rng.permutation(len(colour_names))
     colours = [colour_names[picks[i % len(colour_names)]] for i in range(len(placements))]
+    textures = None
+    if config.appearance == "printed":
+        # Its own generator per object: the flat colours and the table above do not move.
+        textures = [
+            printed_texture(_body(name).mesh.bounds, transform, PALETTE[colour], np.random.default_rng([seed, 6, index]))
+            for index, ((name, transform, _), colour) in enumerate(zip(placements, colours))
+        ]
     view = render_scene(
-        raycaster, camera_to_world, intrinsics, [PALETTE[c] for c in colours], table_seed=int(colour_rng.integers(2**31))
+        raycaster,
+        camera_to_world,
+        intrinsics,
+        [PALETTE[c] for c in colours],
+        table_seed=int(colour_rng.integers(2**31)),
+        object_textures=textures,
     )
     timings["render"] = time.perf_counter() - started
 
@@ -1034,6 +1159,9 @@ def generate_scene(
         normals=view.normals,
         instance=view.instance,
         timings_s=timings,
+        camera_view=view_kind,
+        appearance=config.appearance,
+        table_to_world=table_to_world,
     )
 
 
@@ -1096,9 +1224,12 @@ def write_benchmark_set(
 
 
 __all__ = [
+    "APPEARANCES",
     "BENCHMARK_SIDECAR",
+    "CAMERAS",
     "DEFAULT_SEEDS",
     "TABLE_ID",
+    "VIEWS",
     "GeneratedScene",
     "SceneConfig",
     "SceneObject",
