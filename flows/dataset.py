@@ -30,9 +30,10 @@ from pydantic import BaseModel, Field
 from flows.params import PipelineChoice, resolve_config
 from flows.storage import open_store
 from scenecomplete.datasets import open_dataset
+from scenecomplete.errors import BudgetExceeded
 from scenecomplete.model import SceneManifest, SceneStatus
 from scenecomplete.pipeline.config import PipelineConfig
-from scenecomplete.pipeline.export import stage_provenance
+from scenecomplete.pipeline.export import commit_failure, stage_provenance
 from scenecomplete.stages.registry import STAGES
 from scenecomplete.storage import ArtifactStore
 from tasks.retry import retry_options
@@ -177,7 +178,8 @@ def run_dataset(
         try:
             manifest: SceneManifest = future.result()
         except Exception as error:  # noqa: BLE001 - one scene's failure is recorded, not raised
-            reason = f"{type(error).__name__}: {error}"
+            # A budget's message is written to be read as it is; others are named by their type.
+            reason = str(error) if isinstance(error, BudgetExceeded) else f"{type(error).__name__}: {error}"
             logger.error("scene %s failed: %s", scene_id, reason)
             record_failure(store, scene_id, config, reason)
             outcomes[scene_id] = SceneOutcome(scene_id=scene_id, status="failed", seconds=seconds, message=reason)
@@ -220,18 +222,7 @@ def changed_stages(manifest: SceneManifest, config: PipelineConfig) -> list[str]
 
 def record_failure(store: ArtifactStore, scene_id: str, config: PipelineConfig, reason: str) -> None:
     """Write a failed manifest, unless a good result exists (a failed retry never hides it)."""
-    existing = store.read_manifest(scene_id)
-    if existing is not None and existing.status is not SceneStatus.FAILED:
-        return
-    store.commit_manifest(
-        SceneManifest(
-            scene_id=scene_id,
-            status=SceneStatus.FAILED,
-            profile=config.profile,
-            stages=stage_provenance(config),
-            message=reason[:4000],
-        )
-    )
+    commit_failure(store, scene_id, config, reason)
 
 
 def stage_counts(manifest: SceneManifest, computed: bool = True) -> dict[str, StageCount]:

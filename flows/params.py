@@ -23,7 +23,8 @@ class PipelineChoice(BaseModel):
     seeds: int | None = Field(default=None, ge=1, le=64, description="Hypotheses per object (default: the profile's).")
     config_file: str | None = Field(default=None, description="YAML file of per-stage backends, read on the worker.")
     overrides: dict[str, Any] = Field(
-        default_factory=dict, description="'<stage>.<field>' (or '<stage>.backend') to value, applied last."
+        default_factory=dict,
+        description="'<stage>.<field>' (or '<stage>.backend', 'frame_budget_s', 'max_objects') to value, applied last.",
     )
 
     def build(self) -> PipelineConfig:

@@ -7,6 +7,8 @@ manifest is committed last. Reruns hit the cache at every stage that did not cha
 
 from __future__ import annotations
 
+import time
+
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
@@ -34,11 +36,15 @@ def reconstruct_scene_flow(
 
     ``storage_block`` names an ``S3Storage`` block with the store's credentials (default: the
     environment's, for ``s3://`` stores); secrets are never parameters of a run.
+
+    A scene over its budget (``frame_budget_s``, ``max_objects``) stops starting tasks, commits
+    a failed manifest saying why, and fails the run with :class:`BudgetExceeded`.
     """
+    started_at = time.time()  # the frame's budget (config.frame_budget_s) counts ingest too
     config = resolve_config(config)
     store = open_store(out_url, storage_block)
     frame_ref = ingest_task.with_options(**retry_options())(dataset_url, layout, scene_id, store, config.ingest)
-    manifest = reconstruct_scene(frame_ref, config, store, PrefectExecutor())
+    manifest = reconstruct_scene(frame_ref, config, store, PrefectExecutor(), started_at=started_at)
     create_markdown_artifact(
         key=_artifact_key(f"scene-{scene_id}"), markdown=scene_summary_markdown(manifest, store), description=f"Scene {scene_id}"
     )

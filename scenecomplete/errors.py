@@ -1,7 +1,8 @@
 """The project's exception hierarchy.
 
 Orchestration decides what to retry by class: :class:`InputError` (the data is wrong) fails at
-once, :class:`TransientError` (storage I/O, timeouts, GPU memory) may be retried, and
+once, :class:`TransientError` (storage I/O, timeouts, GPU memory) may be retried,
+:class:`BudgetExceeded` (a frame ran out of its time or object budget) fails at once, and
 :class:`BackendUnavailable` (a package or weights are missing) is a set-up problem to report.
 """
 
@@ -37,6 +38,20 @@ class BackendUnavailable(SceneCompleteError, RuntimeError):
     The message says what to install or where to put the weights; there is never a silent
     fallback to another backend.
     """
+
+
+class BudgetExceeded(SceneCompleteError, RuntimeError):
+    """A frame would cost more than its configured budget: its time ran out, or segmentation
+    found more objects than a frame is allowed to have.
+
+    Not transient: a retry under the same budget runs out again. The work already stored is kept,
+    so a rerun with a larger budget resumes from it.
+    """
+
+    def __init__(self, scene_id: str, problem: str) -> None:
+        self.scene_id = scene_id
+        self.problem = problem
+        super().__init__(f"scene {scene_id}: {problem}")
 
 
 class TransientError(SceneCompleteError, RuntimeError):

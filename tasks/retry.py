@@ -1,6 +1,7 @@
 """Which failures are worth a retry, and how long to wait between tries.
 
-Bad input fails at once (retrying cannot fix the data); storage I/O, timeouts, dropped
+Bad input fails at once (retrying cannot fix the data), and so does a frame over its budget
+(a retry would run out again; a rerun with a larger budget resumes from the stored steps); storage I/O, timeouts, dropped
 connections and GPU out-of-memory are transient and retried with exponential backoff and jitter.
 
 The backoff is 1 s, 4 s, 16 s (each stretched by up to 50% jitter, so workers that failed
@@ -17,6 +18,7 @@ from typing import Any
 
 from scenecomplete.errors import (
     BackendUnavailable,
+    BudgetExceeded,
     ConfigError,
     InputError,
     TransientError,
@@ -30,7 +32,7 @@ DELAY_SCALE_VARIABLE = "SCENECOMPLETE_RETRY_DELAY_SCALE"
 
 def is_transient(error: BaseException) -> bool:
     """True for failures that may pass on a second try."""
-    if isinstance(error, (InputError, ConfigError, BackendUnavailable)):
+    if isinstance(error, (InputError, ConfigError, BackendUnavailable, BudgetExceeded)):
         return False
     if isinstance(error, (TransientError, TimeoutError, ConnectionError)):
         return True

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 from prefect import task
 
 from scenecomplete.datasets import open_dataset
@@ -35,6 +37,12 @@ def reconstruct_scene_task(
     transient failure (a storage outage, a GPU out of memory) resumes from the last finished
     step rather than from the start. GPU stages hold a slot of the ``gpu`` concurrency limit
     while they run (see ``tasks.stages``), CPU stages none.
+
+    The frame's budget counts from the start of this task run (not from submission: waiting in
+    the runner's queue is not the frame's cost). Running out of it is not retried: a retry would
+    run out again.
     """
+    started_at = time.time()
     frame = open_dataset(dataset_url, layout).read(scene_id).frame
-    return reconstruct_scene(ingest_frame(store, frame, config.ingest), config, store, MeteredExecutor())
+    frame_ref = ingest_frame(store, frame, config.ingest)
+    return reconstruct_scene(frame_ref, config, store, MeteredExecutor(), started_at=started_at)

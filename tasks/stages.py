@@ -31,6 +31,7 @@ from typing import Any
 from prefect import task
 
 from scenecomplete.pipeline import steps
+from scenecomplete.pipeline.budget import FrameBudget
 from scenecomplete.pipeline.executor import InProcessExecutor
 from scenecomplete.pipeline.results import StepResult
 from scenecomplete.stages.registry import BackendConfig
@@ -55,7 +56,8 @@ def step_cache_key(context: Any, parameters: dict[str, Any]) -> str:
     """The artifact digest of the call, qualified by the store (results name that store's keys)."""
     store = parameters["store"]
     config = parameters["config"]
-    rest = [value for name, value in parameters.items() if name not in ("store", "config")]
+    # The frame's budget decides whether a step may start, never what it computes.
+    rest = [value for name, value in parameters.items() if name not in ("store", "config", "budget")]
     store_tag = hashlib.sha256(store.url.encode()).hexdigest()[:12]
     return f"{config.stage}-{config.name}-{steps.step_digest(config, *rest)}-{store_tag}"
 
@@ -91,20 +93,37 @@ TASK_OF_STEP = {
 
 
 class PrefectExecutor:
-    """Runs the scene graph's steps as Prefect tasks; handles are Prefect futures."""
+    """Runs the scene graph's steps as Prefect tasks; handles are Prefect futures.
+
+    The graph submits a whole scene at once, so the frame's budget travels into every task as
+    its ``budget`` parameter and the step checks it when the task starts (after its inputs are
+    done), not here: a task queued behind the deadline fails at once instead of computing.
+    """
 
     def __init__(self) -> None:
         self._retry = retry_options()
+        self._submitted: list[Any] = []
 
-    def submit(self, stage: str, fn, *args: Any, label: str):
+    def submit(self, stage: str, fn, *args: Any, label: str, budget: FrameBudget | None = None):
         config: BackendConfig = args[1]
         options: dict[str, Any] = {"task_run_name": f"{stage}-{label}", **self._retry}
         tags = stage_tags(config)
         if tags:
             options["tags"] = tags
-        return TASK_OF_STEP[fn].with_options(**options).submit(*args)
+        future = TASK_OF_STEP[fn].with_options(**options).submit(*args, budget=budget)
+        self._submitted.append(future)
+        return future
 
     def result(self, handle: Any) -> StepResult:
+        handle.wait()
+        if handle.state.name == "NotReady":
+            # An input of this step failed, so it never ran and its own error would only say
+            # "not ready": raise the scene's first failure instead (a step out of budget, say).
+            for earlier in self._submitted:
+                if earlier is handle:
+                    break
+                if earlier.state.is_failed():
+                    earlier.result()
         value: StepResult = handle.result()
         if handle.state.name == "Cached":  # Prefect served it: nothing was computed this run
             value = value.model_copy(update={"computed": False})
@@ -137,9 +156,13 @@ class MeteredExecutor(InProcessExecutor):
         super().__init__()
         self._slot = slot
 
-    def submit(self, stage: str, fn: Callable[..., Any], *args: Any, label: str) -> Any:
+    def submit(
+        self, stage: str, fn: Callable[..., Any], *args: Any, label: str, budget: FrameBudget | None = None
+    ) -> Any:
         store, config, *rest = args
         if not config.uses_gpu() or steps.is_stored(store, config, *rest):  # a stored result needs no GPU
-            return super().submit(stage, fn, *args, label=label)
+            return super().submit(stage, fn, *args, label=label, budget=budget)
+        if budget is not None:
+            budget.check(stage)  # before waiting for a GPU slot, which may take long
         with self._slot():
-            return super().submit(stage, fn, *args, label=label)
+            return super().submit(stage, fn, *args, label=label, budget=budget)

@@ -27,6 +27,9 @@ PROFILES: dict[str, dict[str, str | dict[str, Any]]] = {
     },
 }
 
+# Top-level settings a YAML file or an override names directly (no stage, no section).
+LIMITS = ("frame_budget_s", "max_objects")
+
 
 class IngestConfig(BaseModel):
     """How a frame is cleaned once as it enters the store, before any stage reads it."""
@@ -48,6 +51,14 @@ class PipelineConfig(BaseModel):
     seeds: int = Field(default=4, ge=1, le=64, description="Hypotheses per object (seeds of inpaint and generate).")
     stages: dict[str, BackendConfig] = Field(description="Backend config per stage name.")
     ingest: IngestConfig = Field(default_factory=IngestConfig, description="Clean-up of the frame at ingest.")
+    # The two limits below bound what a frame may cost; they never change a result, so they are
+    # not part of any artifact key or of a manifest's stages (a rerun with other limits reuses all).
+    frame_budget_s: float | None = Field(
+        default=300.0, gt=0.0, description="Wall seconds a frame may take before it fails (null: unbounded)."
+    )
+    max_objects: int | None = Field(
+        default=40, ge=1, description="More objects than this from segmentation fail the frame at once (null: any)."
+    )
 
     @field_validator("stages", mode="before")
     @classmethod
@@ -79,8 +90,10 @@ def load_pipeline_config(
     """A profile, then a YAML file, then ``stage.field=value`` overrides, each on top of the last.
 
     A YAML file maps stage names to a backend name or ``{backend: name, field: value, ...}``,
-    and may set ``seeds`` and ``ingest`` (``{filter_depth: false}``, ``{depth_filter: {noise_k: 4}}``).
-    Overrides of the ingest section may go any depth: ``ingest.depth_filter.noise_k=4``.
+    and may set ``seeds``, ``ingest`` (``{filter_depth: false}``, ``{depth_filter: {noise_k: 4}}``)
+    and the frame's limits (``frame_budget_s``, ``max_objects``). Overrides of the ingest section
+    may go any depth: ``ingest.depth_filter.noise_k=4``; a limit is set by its name alone:
+    ``frame_budget_s=600``.
     """
     if profile not in PROFILES:
         raise ConfigError(f"unknown profile {profile!r} (known: {', '.join(PROFILES)})")
@@ -90,6 +103,7 @@ def load_pipeline_config(
     custom = False
     chosen_seeds = 4
     ingest: dict[str, Any] = {}
+    limits: dict[str, Any] = {}
     if config_file is not None:
         try:
             document = yaml.safe_load(Path(config_file).read_text()) or {}
@@ -104,6 +118,8 @@ def load_pipeline_config(
                 if not isinstance(value, Mapping):
                     raise ConfigError(f"{config_file}: 'ingest' must be a mapping of ingest settings")
                 _merge(ingest, value)
+            elif key in LIMITS:
+                limits[key] = value
             elif key in STAGES:
                 spec = {"backend": value} if isinstance(value, str) else dict(value)
                 if spec.get("backend", specs[key]["backend"]) != specs[key]["backend"]:
@@ -112,15 +128,21 @@ def load_pipeline_config(
                     specs[key].update(spec)
                 custom = True
             else:
-                raise ConfigError(f"{config_file}: unknown key {key!r} (stages: {', '.join(STAGES)}, seeds, ingest)")
+                raise ConfigError(
+                    f"{config_file}: unknown key {key!r} (stages: {', '.join(STAGES)}, seeds, ingest, {', '.join(LIMITS)})"
+                )
     for dotted, value in (overrides or {}).items():
+        if dotted in LIMITS:
+            limits[dotted] = value
+            continue
         stage, _, field = dotted.partition(".")
         if stage == "ingest" and field:
             _merge(ingest, _nest(field.split("."), value))
             continue
         if stage not in STAGES or not field:
             raise ConfigError(
-                f"override {dotted!r} must look like <stage>.<field>, <stage>.backend or ingest.<field>[.<field>]"
+                f"override {dotted!r} must look like <stage>.<field>, <stage>.backend, ingest.<field>[.<field>]"
+                f" or one of {', '.join(LIMITS)}"
             )
         if field == "backend":
             specs[stage] = {"backend": value}
@@ -135,6 +157,7 @@ def load_pipeline_config(
             seeds=chosen_seeds,
             stages=specs,
             ingest=ingest,
+            **limits,
         )
     except ValidationError as error:
         reasons = "; ".join(_reason(e) for e in error.errors())
@@ -150,7 +173,8 @@ def _reason(error: Any) -> str:
     message = str(error["msg"]).removeprefix("Value error, ")
     # Stage errors name their field themselves; an ingest setting is named by its dotted path.
     location = error.get("loc") or ()
-    return f"{'.'.join(map(str, location))}: {message}" if location and location[0] == "ingest" else message
+    named = location and (location[0] == "ingest" or location[0] in LIMITS)
+    return f"{'.'.join(map(str, location))}: {message}" if named else message
 
 
 def _nest(path: list[str], value: Any) -> dict[str, Any]:

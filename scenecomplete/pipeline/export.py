@@ -139,6 +139,30 @@ def commit_scene(
     return manifest
 
 
+def commit_failure(
+    store: ArtifactStore, scene_id: str, config: PipelineConfig, message: str, frame_ref: FrameRef | None = None
+) -> SceneManifest | None:
+    """Commit a failed manifest with its reason, unless a good result exists (a failed rerun
+    never hides one); returns what was committed, or None.
+
+    It names no files: the steps a failed scene finished stay in the store under their own keys
+    (a rerun reuses them), but nothing under the scene's folder claims to be its result.
+    """
+    existing = store.read_manifest(scene_id)
+    if existing is not None and existing.status is not SceneStatus.FAILED:
+        return None
+    manifest = SceneManifest(
+        scene_id=scene_id,
+        status=SceneStatus.FAILED,
+        frame=frame_ref,
+        profile=config.profile,
+        stages=stage_provenance(config),
+        message=message[:4000],
+    )
+    store.commit_manifest(manifest)
+    return manifest
+
+
 def scene_glb(meshes: Sequence[tuple[int, str, object, np.ndarray]]) -> bytes:
     """Every object as its own named geometry, placed in the camera frame (metres, no axis change)."""
     import trimesh

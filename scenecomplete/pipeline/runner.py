@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 from scenecomplete.model import RGBDFrame, SceneManifest
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.executor import InProcessExecutor
@@ -15,7 +17,13 @@ def reconstruct_frame(
 ) -> SceneManifest:
     """Store the frame, run the scene graph in-process, return the committed manifest.
 
-    ``workers`` > 1 overlaps independent objects and seeds on a thread pool.
+    ``workers`` > 1 overlaps independent objects and seeds on a thread pool. The frame's budget
+    (``config.frame_budget_s``) counts from here, ingest included.
+
+    Raises:
+        BudgetExceeded: the frame ran out of its budget; its failed manifest is committed.
     """
+    started_at = time.time()
     with InProcessExecutor(workers) as executor:
-        return reconstruct_scene(ingest_frame(store, frame, config.ingest), config, store, executor)
+        frame_ref = ingest_frame(store, frame, config.ingest)
+        return reconstruct_scene(frame_ref, config, store, executor, started_at=started_at)

@@ -4,6 +4,10 @@ A step reads its inputs from the store, derives the artifact digest of its compu
 the inputs' content hashes, the backend's name, version and parameters, and the seed, and
 returns the stored result if there is one. Otherwise it runs the backend, writes the outputs,
 and writes ``result.json`` last, so a step interrupted half-way is simply recomputed.
+
+Every step takes an optional ``budget`` (the frame's deadline, see ``pipeline.budget``): a step
+that would compute checks it first; one that only reads its stored result does not, since that
+costs nothing. The budget is not an input of the computation and never enters its digest.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import numpy as np
 from scenecomplete.errors import InputError
 from scenecomplete.geometry.depth_filter import DEPTH_FILTER_VERSION, filter_depth
 from scenecomplete.model import ArtifactRef, FrameRef, ObjectMask, Pose, Provenance, RGBDFrame
+from scenecomplete.pipeline.budget import FrameBudget
 from scenecomplete.pipeline.config import IngestConfig
 from scenecomplete.pipeline.results import (
     EnumerateResult,
@@ -126,11 +131,14 @@ def _run_cached(
     args: Sequence[Any],
     result_type: type[ResultT],
     compute: Callable[[str, Callable[[str], str]], ResultT],
+    budget: FrameBudget | None,
 ) -> ResultT:
     digest = step_digest(config, *args)
     result_key = artifact_key(config.stage, config.name, digest, "result.json")
     if store.exists(result_key):
         return store.get_model(result_key, result_type).model_copy(update={"computed": False})
+    if budget is not None:
+        budget.check(config.stage)
     started = time.perf_counter()
     result = compute(digest, lambda name: artifact_key(config.stage, config.name, digest, name))
     result = result.model_copy(update={"digest": digest, "seconds": time.perf_counter() - started, "computed": True})
@@ -239,18 +247,25 @@ def load_generation_input(
 # ---------------------------------------------------------------------------- steps
 
 
-def enumerate_objects(store: ArtifactStore, config: BackendConfig, frame_ref: FrameRef) -> EnumerateResult:
+def enumerate_objects(
+    store: ArtifactStore, config: BackendConfig, frame_ref: FrameRef, *, budget: FrameBudget | None = None
+) -> EnumerateResult:
     """Stage 1: text prompts naming the objects in the frame."""
 
     def compute(digest: str, key: Callable[[str], str]) -> EnumerateResult:
         prompts = backend(config).enumerate(load_frame(store, frame_ref))
         return EnumerateResult(digest=digest, prompts=tuple(prompts))
 
-    return _run_cached(store, config, (frame_ref,), EnumerateResult, compute)
+    return _run_cached(store, config, (frame_ref,), EnumerateResult, compute, budget)
 
 
 def segment_objects(
-    store: ArtifactStore, config: BackendConfig, frame_ref: FrameRef, enumerated: EnumerateResult
+    store: ArtifactStore,
+    config: BackendConfig,
+    frame_ref: FrameRef,
+    enumerated: EnumerateResult,
+    *,
+    budget: FrameBudget | None = None,
 ) -> SegmentResult:
     """Stage 2: one non-overlapping visible mask per object, and the table plane."""
 
@@ -272,7 +287,7 @@ def segment_objects(
         plane = None if segmentation.table_plane is None else tuple(float(v) for v in segmentation.table_plane)
         return SegmentResult(digest=digest, masks=tuple(masks), table_plane=plane, message=segmentation.message)
 
-    return _run_cached(store, config, (frame_ref, enumerated), SegmentResult, compute)
+    return _run_cached(store, config, (frame_ref, enumerated), SegmentResult, compute, budget)
 
 
 def inpaint_object(
@@ -282,6 +297,8 @@ def inpaint_object(
     segmentation: SegmentResult,
     object_index: int,
     seed: int,
+    *,
+    budget: FrameBudget | None = None,
 ) -> InpaintResult:
     """Stage 3: the object's amodal mask and appearance, for one seed."""
 
@@ -297,7 +314,7 @@ def inpaint_object(
             crop=tuple(int(v) for v in view.crop),
         )
 
-    return _run_cached(store, config, (frame_ref, segmentation, object_index, seed), InpaintResult, compute)
+    return _run_cached(store, config, (frame_ref, segmentation, object_index, seed), InpaintResult, compute, budget)
 
 
 def generate_shape(
@@ -306,6 +323,8 @@ def generate_shape(
     frame_ref: FrameRef,
     segmentation: SegmentResult,
     inpainted: InpaintResult,
+    *,
+    budget: FrameBudget | None = None,
 ) -> GenerateResult:
     """Stage 4: a closed mesh of the whole object from its amodal view, for one seed."""
     seed = inpainted.seed
@@ -323,7 +342,7 @@ def generate_shape(
             metric=shape.metric,
         )
 
-    return _run_cached(store, config, (frame_ref, segmentation, inpainted), GenerateResult, compute)
+    return _run_cached(store, config, (frame_ref, segmentation, inpainted), GenerateResult, compute, budget)
 
 
 def _shape(store: ArtifactStore, generated: GenerateResult) -> GeneratedShape:
@@ -342,6 +361,8 @@ def scale_shape(
     segmentation: SegmentResult,
     inpainted: InpaintResult,
     generated: GenerateResult,
+    *,
+    budget: FrameBudget | None = None,
 ) -> ScaleResult:
     """Stage 5: the factor that takes the generated mesh to metres."""
 
@@ -352,7 +373,7 @@ def scale_shape(
             raise ValueError(f"{config.name} scale backend returned an invalid scale {factor}")
         return ScaleResult(digest=digest, object_index=generated.object_index, seed=generated.seed, scale=factor)
 
-    return _run_cached(store, config, (frame_ref, segmentation, inpainted, generated), ScaleResult, compute)
+    return _run_cached(store, config, (frame_ref, segmentation, inpainted, generated), ScaleResult, compute, budget)
 
 
 def register_shape(
@@ -363,6 +384,8 @@ def register_shape(
     inpainted: InpaintResult,
     generated: GenerateResult,
     scaled: ScaleResult,
+    *,
+    budget: FrameBudget | None = None,
 ) -> RegisterResult:
     """Stage 6: the metric mesh's 6-DoF pose against the object's partial cloud.
 
@@ -392,7 +415,7 @@ def register_shape(
             watertight=bool(mesh.is_watertight),
         )
 
-    return _run_cached(store, config, (frame_ref, segmentation, inpainted, generated, scaled), RegisterResult, compute)
+    return _run_cached(store, config, (frame_ref, segmentation, inpainted, generated, scaled), RegisterResult, compute, budget)
 
 
 def initial_pose(generated: GenerateResult, metric_mesh: Any, points: np.ndarray) -> Pose:
@@ -421,6 +444,8 @@ def select_scene(
     frame_ref: FrameRef,
     segmentation: SegmentResult,
     registered: Sequence[RegisterResult],
+    *,
+    budget: FrameBudget | None = None,
 ) -> SelectResult:
     """Selection: rank every object's hypotheses, jointly across objects."""
     ordered = sorted(registered, key=lambda r: (r.object_index, r.seed))
@@ -447,4 +472,4 @@ def select_scene(
             terms={f"{o}/{h}": {k: float(v) for k, v in t.items()} for (o, h), t in selection.terms.items()},
         )
 
-    return _run_cached(store, config, (frame_ref, segmentation, registered), SelectResult, compute)
+    return _run_cached(store, config, (frame_ref, segmentation, registered), SelectResult, compute, budget)
