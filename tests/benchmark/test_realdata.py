@@ -4,8 +4,6 @@ to end, and (when the shared real frames are present) two real frames."""
 from __future__ import annotations
 
 import json
-import os
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -27,6 +25,7 @@ from scenecomplete.benchmark.realdata import (
     table_band_mask,
 )
 from scenecomplete.model import CameraIntrinsics
+from tests.support.realdata import require_realdata
 from tests.backends.classical.tabletop_scenes import BLUE_CYLINDER, RED_BOX, YELLOW_BOX, render
 
 CAMERA = CameraIntrinsics(fx=100.0, fy=100.0, cx=49.5, cy=49.5, width=100, height=100)
@@ -194,18 +193,12 @@ def test_a_failing_frame_is_recorded_and_the_rest_go_on(tmp_path):
 # ---------------------------------------------------------------------------- real frames
 
 
-def _realdata() -> Path:
-    return Path(os.environ.get("SCENECOMPLETE_REALDATA", Path(__file__).resolve().parents[2].parent / "shared" / "realdata"))
-
-
 def test_two_real_frames_give_well_formed_outputs(tmp_path):
     from typer.testing import CliRunner
 
     from scenecomplete.cli import app
 
-    root = _realdata()
-    if not (root / "README.md").exists() and not any(root.glob("*/rgb.png")):
-        pytest.skip(f"no real frames at {root}")
+    root = require_realdata()
     out = tmp_path / "out"
     result = CliRunner().invoke(app, ["benchmark", "--dataset", str(root), "--out", str(out), "--seeds", "1",
                                       "--limit", "2", "--workers", "2"])

@@ -132,6 +132,12 @@ class TabletopParams(BaseModel):
     colour_merge: float = Field(
         default=10.0, gt=0, description="Shading-invariant colour distance below which adjacent regions merge."
     )
+    smooth_boundary: float = Field(
+        default=0.4,
+        ge=0,
+        le=1,
+        description="Largest fraction of depth-jump or concave pixels on a boundary that colour may not cut.",
+    )
     convex_merge_solidity: float = Field(
         default=0.7,
         gt=0,
@@ -142,6 +148,12 @@ class TabletopParams(BaseModel):
     )
     seen_into_solidity: float = Field(
         default=0.8, gt=0, description="Union solidity at which a region seen behind another is its inside (a bowl's)."
+    )
+    part_fraction: float = Field(
+        default=0.15,
+        gt=0,
+        le=1,
+        description="A region this much smaller than its neighbour, joined by a crease, may be its part (a cap).",
     )
     crease_colour_merge: float = Field(
         default=4.0,
@@ -164,7 +176,7 @@ class TabletopParams(BaseModel):
         default=0.012, ge=0, description="Objects must reach this height above the table, metres."
     )
     min_over_table: float = Field(
-        default=0.8, ge=0, le=1, description="Fraction of an object that must lie over the table's extent."
+        default=0.5, ge=0, le=1, description="Fraction of an object that must lie over the table's extent."
     )
     bridge_gap_fraction: float = Field(
         default=0.08,
@@ -369,7 +381,7 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
             merged=labels,
         )
     gap_px = round(params.bridge_gap_fraction * max(height_px, width_px))
-    labels = _bridge_occlusions(labels, points, valid, rgb_blur, frame.intrinsics.fx, gap_px, params)
+    labels = _bridge_occlusions(labels, points, valid, unlike_table, rgb_blur, frame.intrinsics.fx, gap_px, params)
     if trace is not None:
         trace.update(bridged=labels, within_table=within_table)
         if height is not None:
@@ -589,7 +601,7 @@ def _foreground_on_table(
     # A mat on a bench, a table among others: the surface the objects stand on is the largest
     # connected region at the table's height that faces up and has the table's colour.
     facing_up = at_table[::2, ::2] & (np.einsum("hwc,c->hw", coarse_normals, plane[:3].astype(np.float32)) > 0.85)
-    surface = _main_surface(facing_up & like_table[::2, ::2])
+    surface = _main_surface(facing_up & like_table[::2, ::2], rising[::2, ::2])
     over_table, within_table = _over_table(points, plane, points[::2, ::2][surface], valid)
     standing = over_table & (height > min_height) & (height < params.max_height)
     # Pixels right next to a standing object mix its colour into the table's (blur,
@@ -600,19 +612,29 @@ def _foreground_on_table(
     return foreground, at_table & ~flat, unlike_table, within_table
 
 
-def _main_surface(table: np.ndarray) -> np.ndarray:
-    """``(H, W)`` bool: the largest connected region of the ``(H, W)`` table pixels.
+def _main_surface(table: np.ndarray, rising: np.ndarray) -> np.ndarray:
+    """``(H, W)`` bool: the connected regions of the ``(H, W)`` table pixels that carry things.
 
     Other tables, shelves and benches at the same height (a lab behind the workspace, the
     bench around a mat) lie in the table's plane too, but they are not where the objects
-    stand. Gaps of a few pixels (cables, shadows without depth) are closed first.
+    stand. Kept: the largest region, and the regions at least a tenth its size that touch
+    what rises above the table (``rising``, ``(H, W)`` bool) — the strips of table the objects
+    cut off from the rest, behind them. Gaps of a few pixels (cables, shadows without depth)
+    are closed first.
     """
     closed = cv2.morphologyEx(table.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
     count, labels, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
     if count <= 1:
         return table
-    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    return table & (labels == largest)
+    sizes = stats[1:, cv2.CC_STAT_AREA]
+    largest = 1 + int(np.argmax(sizes))
+    touching = np.zeros(count, bool)
+    near = cv2.dilate(rising.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    touching[np.unique(labels[near])] = True
+    keep = np.zeros(count, bool)
+    keep[1:] = touching[1:] & (sizes >= 0.1 * sizes.max())
+    keep[largest] = True
+    return table & keep[labels]
 
 
 def _over_table(
@@ -1026,15 +1048,22 @@ def _merge_regions(
             # Seen into: the inside of a bowl or a cup lies behind its front wall, across the
             # rim, and is of its colour; together the two make one convex silhouette.
             return params.colour_merge + distance
-        if not cut and union_solidity(a, b) >= params.convex_merge_solidity:
-            # Print, labels and the faces of one box differ in colour but join without a step
-            # or a concave crease, and together they still make one compact silhouette; two
-            # objects side by side seldom do. After the colour matches, so those go first.
+        if geometric <= params.smooth_boundary * total and union_solidity(a, b) >= params.convex_merge_solidity:
+            # Print, labels and the faces of one box differ in colour but join smoothly, with
+            # (almost) no step or concave crease, and together they still make one compact
+            # silhouette; two objects side by side seldom do both. After the colour matches.
             return params.colour_merge + distance
         # A concave crease without a depth step between regions of one and the same colour is
-        # most often a joint of one object (a drill's handle, a bottle's neck), not two objects.
+        # most often a joint of one object (a drill's handle, a bottle's neck), not two objects;
+        # so is a much smaller part of a similar colour there (a cap, a mug's handle).
         if jump_fraction <= 0.2 and distance < params.crease_colour_merge:
             return distance
+        if (
+            jump_fraction <= 0.2
+            and area[small] < params.part_fraction * (area[a] + area[b] - area[small])
+            and distance < 2 * params.colour_merge
+        ):
+            return params.colour_merge + distance
         return None
 
     heap: list[tuple[float, int, int, int, int]] = []
@@ -1079,6 +1108,7 @@ def _bridge_occlusions(
     labels: np.ndarray,
     points: np.ndarray,
     valid: np.ndarray,
+    unlike_table: np.ndarray,
     rgb: np.ndarray,
     focal_px: float,
     gap_px: int,
@@ -1147,7 +1177,9 @@ def _bridge_occlusions(
             # The way between: pixels on (nearly) shortest paths from one region to the other.
             between = (to_a + to_b <= nearest + max(2.0, 0.25 * nearest)) & ~in_a & ~in_b
             local_valid = valid[window]
-            seen_table = between & (local == 0) & local_valid
+            # Table seen between them, by height and by colour: the low inside of a white bowl
+            # lies at the table's height too, but it is not of the table's colour.
+            seen_table = between & (local == 0) & local_valid & ~unlike_table[window]
             if nearest > 3 and seen_table.sum() > 0.2 * max(1, between.sum()):
                 continue  # table shows between them: two objects side by side (a crack of a
                 # pixel or two is an edge artefact: mixed pixels, a thin part below the threshold)
@@ -1194,7 +1226,13 @@ def _drop_weak_regions(
     keep = area >= max(1, min_pixels)
     keep[0] = False
     if height is not None:
-        tall = np.asarray(ndimage.maximum(height, labels, index=np.arange(count + 1))) >= params.min_object_height
+        # How high a region rises, robustly: a speck of depth noise on a dark table has a
+        # few high pixels, an object most of its pixels.
+        rise = np.zeros(count + 1)
+        for label, box in enumerate(ndimage.find_objects(labels), start=1):
+            if box is not None and keep[label]:
+                rise[label] = np.percentile(height[box][labels[box] == label], 90)
+        tall = rise >= params.min_object_height
         coloured = np.bincount(labels.ravel(), weights=unlike_table.ravel().astype(np.float64), minlength=count + 1)
         flat_object = (coloured >= 0.6 * area) & (area >= 2 * min_pixels)
         over = np.bincount(labels.ravel(), weights=within_table.ravel().astype(np.float64), minlength=count + 1)
