@@ -25,9 +25,13 @@ One call finds the table plane and splits what stands on it into objects, class-
    when it is mostly a depth jump, a concave crease, or an occluding step at the scale of a
    few pixels (real sensors smooth depth edges into ramps). Across other boundaries regions
    merge when their shading-invariant colours are alike or, geometry first, whatever their
-   colours when together they keep a compact silhouette (print, labels, a box's faces); across
-   a concave crease (not a jump) only when the colours are nearly equal (a joint of one
-   object). Fragments (texture, slivers) join an enclosing or same-coloured neighbour first.
+   colours when their union completes a compact silhouette at least as convex as its parts
+   (print, labels, a box's faces; two objects side by side leave a notch). Across a concave
+   crease (not a jump) they merge when the colours are nearly equal (a joint of one object) or
+   the one is a small part of the other of a similar colour (a cap, a handle); across an
+   occluding step when the region behind is of the front one's colour and the two make one
+   convex silhouette (the inside of a bowl seen over its rim). Fragments (texture, slivers)
+   join an enclosing or same-coloured neighbour first.
 5. **Bridging**: pieces of one object that a nearer object cuts apart (a fork across a box)
    are joined when their colours are alike, what lies between them is in front of them rather
    than visible table, and their facing ends are close in 3D.
@@ -132,12 +136,6 @@ class TabletopParams(BaseModel):
     colour_merge: float = Field(
         default=10.0, gt=0, description="Shading-invariant colour distance below which adjacent regions merge."
     )
-    smooth_boundary: float = Field(
-        default=0.4,
-        ge=0,
-        le=1,
-        description="Largest fraction of depth-jump or concave pixels on a boundary that colour may not cut.",
-    )
     convex_merge_solidity: float = Field(
         default=0.7,
         gt=0,
@@ -154,6 +152,9 @@ class TabletopParams(BaseModel):
         gt=0,
         le=1,
         description="A region this much smaller than its neighbour, joined by a crease, may be its part (a cap).",
+    )
+    solidity_tolerance: float = Field(
+        default=0.02, ge=0, description="How much less convex than its parts a colour-blind merge may be."
     )
     crease_colour_merge: float = Field(
         default=4.0,
@@ -1012,11 +1013,21 @@ def _merge_regions(
             pixels = np.column_stack([u + box[1].start, v + box[0].start]).astype(np.int32)
             hulls[label] = cv2.convexHull(pixels).reshape(-1, 2)
 
-    def union_solidity(a: int, b: int) -> float:
-        hull = cv2.convexHull(np.concatenate([hulls[a], hulls[b]]))
+    def solidity(pixels: float, hull: np.ndarray) -> float:
         # Pixel centres: the hull of a region's pixels is about half its outline short of its area.
         hull_area = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0
-        return float((area[a] + area[b]) / hull_area)
+        return float(pixels / hull_area)
+
+    def union_solidity(a: int, b: int) -> float:
+        return solidity(area[a] + area[b], cv2.convexHull(np.concatenate([hulls[a], hulls[b]])))
+
+    def completes(a: int, b: int) -> bool:
+        """Whether the union of two regions is a compact silhouette at least as convex as the
+        less convex of the two: print on a box fills the box's outline, while two objects side
+        by side leave a notch between them that neither had."""
+        union = union_solidity(a, b)
+        parts = min(solidity(area[a], hulls[a]), solidity(area[b], hulls[b]))
+        return union >= params.convex_merge_solidity and union >= parts - params.solidity_tolerance
 
     def priority(a: int, b: int) -> float | None:
         """Merge priority of two current regions (lower first), None if they must stay apart."""
@@ -1048,10 +1059,10 @@ def _merge_regions(
             # Seen into: the inside of a bowl or a cup lies behind its front wall, across the
             # rim, and is of its colour; together the two make one convex silhouette.
             return params.colour_merge + distance
-        if geometric <= params.smooth_boundary * total and union_solidity(a, b) >= params.convex_merge_solidity:
-            # Print, labels and the faces of one box differ in colour but join smoothly, with
-            # (almost) no step or concave crease, and together they still make one compact
-            # silhouette; two objects side by side seldom do both. After the colour matches.
+        if not cut and completes(a, b):
+            # Print, labels and the faces of one box differ in colour but join without a step
+            # or a concave crease, and together they complete one compact silhouette; two
+            # objects side by side leave a notch between them. After the colour matches.
             return params.colour_merge + distance
         # A concave crease without a depth step between regions of one and the same colour is
         # most often a joint of one object (a drill's handle, a bottle's neck), not two objects;

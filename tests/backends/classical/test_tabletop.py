@@ -101,17 +101,18 @@ def test_objects_named_by_colour_and_shape(cluttered):
     assert names == {"red box", "blue cylinder", "yellow box", "green round object"}
 
 
-def test_flush_boxes_split_by_colour_only_when_colour_is_trusted():
-    """Two boxes whose front faces are one plane: no depth or crease between them, only colour.
+def test_flush_boxes_stay_two():
+    """Two boxes whose front faces are one plane: no depth or crease between them.
 
-    Geometry decides first (real objects are printed), so by default they make one compact
-    silhouette and merge; with the colour-blind merge off, colour splits them.
+    Geometry decides first (real objects are printed, so colour alone may not cut), but the
+    union of the two has a notch that neither box has: it does not complete one solid.
     """
     scene = flush_boxes_scene(np.random.default_rng(1))
-    trusted = analyze_tabletop(scene.frame, TabletopParams(convex_merge_solidity=1.5))
-    assert len(trusted.objects) == 2
-    assert best_iou_per_truth(trusted.objects, scene.masks).min() >= 0.8
-    assert len(analyze_tabletop(scene.frame).objects) == 1
+    analysis = analyze_tabletop(scene.frame)
+    assert len(analysis.objects) == 2
+    assert best_iou_per_truth(analysis.objects, scene.masks).min() >= 0.8
+    # Merging whatever stays compact, without asking whether the union completes its parts.
+    assert len(analyze_tabletop(scene.frame, TabletopParams(solidity_tolerance=1.0)).objects) == 1
 
 
 def test_pixels_without_depth_stay_in_the_mask(cluttered):
