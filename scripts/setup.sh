@@ -20,15 +20,16 @@ if [ ! -x "$venv/bin/python" ]; then
   "$python" -m venv "$venv"
 fi
 
-# Reinstall only when the dependency list changed.
+# Reinstall only when the dependency list or the pinned versions changed.
 stamp="$venv/.scenecomplete-installed"
-want="$(sha256sum "$repo/pyproject.toml" | cut -d' ' -f1)"
+want="$(cat "$repo/pyproject.toml" "$repo/constraints.txt" | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "[setup] installing scenecomplete and its dependencies into $venv (a few minutes the first time)" >&2
   "$venv/bin/python" -m pip install -q --upgrade pip >/dev/null
   # torch first, exactly pinned: a looser request can pull a multi-GB CUDA build.
   "$venv/bin/python" -m pip install -q "torch==2.13.0"
-  "$venv/bin/python" -m pip install -q -e "$repo[dev,dask,foundation]"
+  # Exactly the versions CI tested (constraints.txt), not whatever is newest today.
+  "$venv/bin/python" -m pip install -q -e "$repo[dev,dask,foundation]" -c "$repo/constraints.txt"
   echo "$want" > "$stamp"
 fi
 export PATH="$venv/bin:$PATH"
