@@ -10,9 +10,9 @@ One call finds the table plane and splits what stands on it into objects, class-
    inliers' normals agree with it (a large ball filling the view has a band of points near
    some plane too). The table is the plane that carries the objects: the largest one, unless a
    parallel plane well above it covers a table's area (a table standing on the floor). Its
-   extent is the largest connected region of table-coloured, upward-facing pixels at its
-   height (not the other benches of a lab). Without a table the analysis goes on over the
-   whole frame and says so in its message.
+   extent is made of the upward-facing, table-coloured regions at its height that carry
+   things (not the other benches of a lab, not the bench around a mat). Without a table the
+   analysis goes on over the whole frame and says so in its message.
 2. **Foreground**: points 6 mm to 0.5 m above the table whose drop onto the plane lands on the
    table (not a wall or the floor beyond it), plus flat things barely above the depth noise
    (a fork, a lid) that a Gaussian model of the table's colour rejects.
@@ -106,7 +106,9 @@ class TabletopParams(BaseModel):
         default=0.08, ge=0, description="Area a support surface above the largest plane must cover, square metres."
     )
     min_support_rise: float = Field(
-        default=0.25, ge=0, description="Height a support surface must stand above the largest plane (a table over the floor), metres."
+        default=0.25,
+        ge=0,
+        description="Height a support surface must stand above the largest plane (a table over the floor), metres.",
     )
     analysis_max_size: int = Field(
         default=640, ge=64, description="Larger frames are analysed subsampled to this many pixels on their long side."
@@ -282,7 +284,7 @@ def subsample_frame(frame: RGBDFrame, stride: int) -> RGBDFrame:
     height_px, width_px = depth.shape
     rgb = cv2.resize(frame.rgb, (width_px, height_px), interpolation=cv2.INTER_AREA)
     k = frame.intrinsics
-    offset = (stride - 1) / 2.0  # the kept pixel's centre in the original image, minus its block's
+    offset = stride // 2  # kept pixel j is pixel stride * j + offset of the original
     intrinsics = k.model_copy(
         update=dict(
             fx=k.fx / stride,
@@ -518,6 +520,7 @@ def _find_table(
         on_plane = (np.abs(signed_distance(check_points, fit.plane)) < threshold) & usable_normals
         agreeing = float(np.mean(check_normals[on_plane] @ fit.plane[:3] > cos_tolerance)) if on_plane.any() else 0.0
         rays = points[inliers] / np.linalg.norm(points[inliers], axis=1, keepdims=True)
+        # A pixel seen at a grazing angle covers more of the plane; past 5x it is mostly noise.
         incidence = np.maximum(np.abs(rays @ fit.plane[:3]), 0.2)
         area = float(np.sum(pixel_area[inliers] / incidence))
         candidates.append(_PlaneCandidate(fit.plane, fraction, agreeing, area))
@@ -537,12 +540,11 @@ def _find_table(
             f"surface (only {largest.agreeing:.0%} of its points have normals within "
             f"{params.plane_normal_tolerance_deg:g} degrees)"
         )
-    parallel_cos = np.cos(np.radians(params.plane_normal_tolerance_deg))
     above = [
         c
         for c in flat
         if c is not base
-        and c.plane[:3] @ base.plane[:3] > parallel_cos
+        and c.plane[:3] @ base.plane[:3] > cos_tolerance
         and c.area >= params.min_support_area
         # A table over the floor, not the tops of the objects standing on the larger plane.
         and base.plane[3] - c.plane[3] >= params.min_support_rise
@@ -584,14 +586,10 @@ def _foreground_on_table(
     # The height where objects start follows the depth noise: a far table is noisier.
     min_height = np.maximum(params.min_height, 3.0 * noise_sigma(points[..., 2], params))
     at_table = valid & (np.abs(height) <= min_height)
-    # Only what stands over the table counts: not the wall or the floor seen beyond it. The
-    # table's extent comes from pixels at its height that also face up (a wall meets the
-    # table's height along its foot, but faces sideways).
-    # The table's colour: flat things (a fork, a lid) barely rise above the depth noise, and
-    # it is the colour that tells them from the table.
+    # The table's colour, where things stand on it (a mat on a bench, a table among others at
+    # its height): from the table pixels around what rises above the table. Flat things (a
+    # fork, a lid) barely rise above the depth noise; it is their colour that tells them.
     lab = cv2.cvtColor(rgb_blur.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
-    # Its colour where things stand on it (a mat on a bench, a table among others at its
-    # height): the table pixels around what rises above the table.
     rising = (valid & (height > min_height) & (height < params.max_height)).astype(np.uint8)
     near = cv2.dilate(rising, np.ones((31, 31), np.uint8)) & ~cv2.dilate(rising, np.ones((7, 7), np.uint8))
     around = at_table & near.astype(bool)
@@ -599,8 +597,10 @@ def _foreground_on_table(
     # No model of the table's colour (too few table pixels): nothing is told from it by colour.
     unlike_table = valid & np.isfinite(colour_distance_sq) & (colour_distance_sq > params.table_colour_sigma**2)
     like_table = ~np.isfinite(colour_distance_sq) | (colour_distance_sq <= params.surface_colour_sigma**2)
-    # A mat on a bench, a table among others: the surface the objects stand on is the largest
-    # connected region at the table's height that faces up and has the table's colour.
+    # Only what stands over the table counts: not the wall or the floor seen beyond it, nor
+    # the bench around a mat. The table's extent comes from pixels at its height that face up
+    # (a wall meets the table's height along its foot, but faces sideways), have its colour
+    # and form the regions that carry things.
     facing_up = at_table[::2, ::2] & (np.einsum("hwc,c->hw", coarse_normals, plane[:3].astype(np.float32)) > 0.85)
     surface = _main_surface(facing_up & like_table[::2, ::2], rising[::2, ::2])
     over_table, within_table = _over_table(points, plane, points[::2, ::2][surface], valid)
@@ -883,11 +883,11 @@ def _occluding_steps(
 
     Real sensors smooth a depth edge into a ramp several pixels wide, and the pixel-scale jump
     and crease tests miss it. Here each side's surface, seen ``normal_radius`` and twice that
-    many pixels from the boundary (beyond the ramp), is extrapolated across it: where the other side lies *nearer* than that
-    extrapolation by more than the depth-jump threshold, the boundary is an occlusion or a
-    concave contact, as in the convexity criterion of LCCP at a wider support. A convex
-    crease (a box's edge) or print on one surface does not trigger it, from either side.
-    Only pairs whose samples all lie in the two regions count.
+    many pixels from the boundary (beyond the ramp), is extrapolated across it: where the
+    other side lies *nearer* than that extrapolation by more than the depth-jump threshold,
+    the boundary is an occlusion or a concave contact, as in the convexity criterion of LCCP
+    at a wider support. A convex crease (a box's edge) or print on one surface does not
+    trigger it, from either side. Only pairs whose samples all lie in the two regions count.
     """
     k = params.normal_radius
     d = np.moveaxis(depth, axis, -1)
@@ -1224,10 +1224,9 @@ def _drop_weak_regions(
     min_pixels: int,
 ) -> np.ndarray:
     """Relabel 1..K keeping regions with at least ``min_pixels`` that stand over the table
-    (``min_over_table`` of them)
-    and rise ``min_object_height`` above it (flat specks of table noise do not) or, flat,
-    mostly differ from the table's colour (twice the pixels needed: colour alone is weaker
-    evidence). A region touching ``image_edge`` (``(H, W)`` bool, the image's outer pixels)
+    (``min_over_table`` of them) and rise ``min_object_height`` above it (flat specks of table
+    noise do not) or, flat, mostly differ from the table's colour (twice the pixels needed:
+    colour alone is weaker evidence). A region touching ``image_edge`` (``(H, W)`` bool, the image's outer pixels)
     is dropped when it barely rises above the table, when it reaches the height limit, or when
     a tenth of it lies beyond the table's extent."""
     count = int(labels.max())
