@@ -110,6 +110,10 @@ class TabletopParams(BaseModel):
         ge=0,
         description="Height a support surface must stand above the largest plane (a table over the floor), metres.",
     )
+    workspace_box: tuple[float, float, float, float, float, float] | None = Field(
+        default=None,
+        description="Camera-frame box (x0, x1, y0, y1, z0, z1), metres, outside which depth is background.",
+    )
     analysis_max_size: int = Field(
         default=640, ge=64, description="Larger frames are analysed subsampled to this many pixels on their long side."
     )
@@ -192,6 +196,9 @@ class TabletopParams(BaseModel):
     def _heights_ordered(self) -> TabletopParams:
         if self.min_height >= self.max_height:
             raise ValueError(f"min_height ({self.min_height}) must be below max_height ({self.max_height})")
+        box = self.workspace_box
+        if box is not None and not (box[0] < box[1] and box[2] < box[3] and box[4] < box[5]):
+            raise ValueError(f"workspace_box must be (x0, x1, y0, y1, z0, z1) with each low below its high, got {box}")
         return self
 
 
@@ -305,6 +312,14 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
     valid = frame.valid_depth
     depth = _denoised_depth(frame.depth, valid)
     points = pixel_rays(frame.intrinsics).astype(np.float32) * depth[..., None]  # (H, W, 3)
+    if params.workspace_box is not None:
+        # Outside the user's workspace is background: the table is not searched there either.
+        low, high = np.asarray(params.workspace_box[0::2]), np.asarray(params.workspace_box[1::2])
+        valid = valid & np.all((points >= low) & (points <= high), axis=-1)
+        if not valid.any():
+            return TabletopAnalysis(table_plane=None, objects=[], message="no depth inside the workspace box")
+        depth = np.where(valid, depth, 0.0).astype(np.float32)
+        points = np.where(valid[..., None], points, 0.0).astype(np.float32)
 
     # The table check needs normals of every surface; at half resolution they are cheap enough.
     coarse_valid = valid[::2, ::2]

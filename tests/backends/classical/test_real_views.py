@@ -5,6 +5,7 @@ sensor smoothed into ramps."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import trimesh
 
 from scenecomplete.backends.classical.tabletop import (
@@ -12,6 +13,7 @@ from scenecomplete.backends.classical.tabletop import (
     _occluding_steps,
     analyze_tabletop,
 )
+from scenecomplete.geometry.camera import pixel_rays
 from scenecomplete.geometry.plane import plane_angle_deg
 from scenecomplete.model import CameraIntrinsics, RGBDFrame
 from tests.backends.classical.tabletop_scenes import Primitive, cluttered_scene, look_at, render
@@ -90,6 +92,24 @@ def test_a_printed_box_is_one_object():
     # The box's mask holds only the pixels where the box itself (not the label) was hit.
     assert (analysis.objects[0].mask & scene.masks[0]).sum() >= 0.9 * scene.masks[0].sum()
     assert analysis.objects[0].mask.sum() >= 1.5 * scene.masks[0].sum()
+
+
+def test_a_workspace_box_makes_what_lies_outside_it_background():
+    """A robot's base, a bin beside the table: the user knows where the workspace is."""
+    beside = Primitive("box", (0.08, 0.08, 0.12), (0.26, 0.12), (60, 160, 60), "green")
+    scene = render([RED_BOX, BLUE_CYLINDER, beside], np.random.default_rng(0))
+    assert len(analyze_tabletop(scene.frame).objects) == 3
+    points = pixel_rays(scene.frame.intrinsics) * scene.frame.depth[..., None]
+    inside = points[(scene.masks[0] | scene.masks[1]) & scene.frame.valid_depth]
+    low, high = inside.min(axis=0) - 0.05, inside.max(axis=0) + 0.05
+    low[2], high[2] = 0.0, 2.0  # the whole depth range: the table behind the objects too
+    box = tuple(float(v) for pair in zip(low, high) for v in pair)
+    analysis = analyze_tabletop(scene.frame, TabletopParams(workspace_box=box))
+    assert analysis.table_plane is not None
+    assert len(analysis.objects) == 2
+    assert min(best_iou(analysis.objects, m) for m in scene.masks[:2]) >= 0.8
+    with pytest.raises(ValueError, match="workspace_box"):
+        TabletopParams(workspace_box=(0.1, -0.1, 0.0, 1.0, 0.0, 1.0))
 
 
 def test_a_bowl_seen_into_is_one_object():
