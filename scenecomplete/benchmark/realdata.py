@@ -186,7 +186,8 @@ def table_band_mask(
     inlier_distance: float = TABLE_INLIER_DISTANCE,
     margin: float = TABLE_MARGIN,
 ) -> np.ndarray:
-    """``(H, W)`` bool: pixels whose point is ``band`` metres above the table and over it.
+    """``(H, W)`` bool: pixels whose point is ``band`` metres above the table and over it, in
+    8-connected pieces that do not go on above the band (a curtain or a wall over the table).
 
     The table's own surface is the largest 8-connected region of pixels within
     ``inlier_distance`` of ``plane`` (one region, so a distant floor patch or a wall's foot
@@ -231,6 +232,14 @@ def table_band_mask(
     over = np.all(flat @ hull.equations[:, :2].T + hull.equations[:, 2] <= margin, axis=1)
     keep = over & (height >= band[0]) & (height <= band[1])
     out[v[keep], u[keep]] = True
+    # What goes on above the band (a curtain, a wall, a person over the table) is not an object
+    # point even in its lower part: drop the band's pieces that touch it.
+    higher = np.zeros(depth.shape, dtype=np.uint8)
+    higher[v[over & (height > band[1])], u[over & (height > band[1])]] = 1
+    if higher.any():
+        n_pieces, pieces = cv2.connectedComponents(out.astype(np.uint8), connectivity=8)
+        touching = np.unique(pieces[cv2.dilate(higher, np.ones((3, 3), np.uint8)).astype(bool)])
+        out &= ~np.isin(pieces, touching[touching > 0])
     return out
 
 

@@ -104,6 +104,10 @@ def test_table_band_keeps_points_above_the_table_and_over_it():
     depth[60:65, 60:62] = 0.95
     assert not table_band_mask(depth, CAMERA, plane)[60:65, 60:62].any()
     assert table_band_mask(depth, CAMERA, plane, margin=0.02)[60:65, 60:62].all()
+    # A curtain over the table, from 0.7 m above it down to 5 cm: none of it is an object.
+    depth[20:40, 40:50] = np.linspace(0.3, 0.95, 20)[:, None]
+    assert not table_band_mask(depth, CAMERA, plane)[20:40, 40:50].any()
+    assert table_band_mask(depth, CAMERA, plane)[40:50, 20:30].all()
 
 
 def test_bars_pass_and_fail():

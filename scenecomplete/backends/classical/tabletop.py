@@ -150,6 +150,9 @@ class TabletopParams(BaseModel):
     seen_into_colour_merge: float = Field(
         default=20.0, gt=0, description="Colour distance below which a region seen behind another may be its inside."
     )
+    seen_into_concavity: float = Field(
+        default=0.1, ge=0, le=1, description="Share of concave pixels a region seen behind another needs to be its inside."
+    )
     seen_into_solidity: float = Field(
         default=0.8, gt=0, description="Union solidity at which a region seen behind another is its inside (a bowl's)."
     )
@@ -964,6 +967,8 @@ def _merge_regions(
     rgb_sum = np.stack(
         [np.bincount(flat, weights=rgb[..., c].ravel().astype(np.float64), minlength=count + 1) for c in range(3)], 1
     )
+    # Concave pixels inside each region: the inner surface of a bowl or a cup curves away.
+    concave_sum = np.bincount(flat, weights=concave.ravel().astype(np.float64), minlength=count + 1)
 
     # Boundary statistics per adjacent pair: pixel pairs, of which on a jump, of which concave;
     # and each region's whole outline (pairs with any other label, the background included).
@@ -1065,14 +1070,17 @@ def _merge_regions(
                 return -1e6 + area[small] + distance - total / 10.0
         if not cut and distance < params.colour_merge:
             return distance
+        behind = a if b_front > a_front else b
         if (
             cut
             and max(a_front, b_front) > 2 * min(a_front, b_front)
             and distance < params.seen_into_colour_merge
+            and concave_sum[behind] >= params.seen_into_concavity * area[behind]
             and union_solidity(a, b) >= params.seen_into_solidity
         ):
             # Seen into: the inside of a bowl or a cup lies behind its front wall, across the
-            # rim, and is of its colour; together the two make one convex silhouette.
+            # rim, is of its colour and curves away (concave); together the two make one convex
+            # silhouette. An object standing behind another is convex.
             return params.colour_merge + distance
         if not cut and completes(a, b):
             # Print, labels and the faces of one box differ in colour but join without a step
@@ -1112,6 +1120,7 @@ def _merge_regions(
         hulls[a] = cv2.convexHull(np.concatenate([hulls[a], hulls.pop(b)])).reshape(-1, 2)
         area[a] += area[b]
         rgb_sum[a] += rgb_sum[b]
+        concave_sum[a] += concave_sum[b]
         perimeter[a] += perimeter[b] - 2 * adjacency[a][b][0]
         version[a] += 1
         for c, stats in adjacency.pop(b).items():
