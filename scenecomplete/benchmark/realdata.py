@@ -43,7 +43,7 @@ from scenecomplete.errors import InputError
 from scenecomplete.evaluation.matching import mask_iou_matrix, match_by_masks
 from scenecomplete.evaluation.volume import MeshOccupancy
 from scenecomplete.geometry.camera import backproject
-from scenecomplete.geometry.plane import signed_distance
+from scenecomplete.geometry.plane import plane_basis, signed_distance
 from scenecomplete.model import CameraIntrinsics, SceneSample
 
 SURFACE_TOL = 0.005
@@ -169,14 +169,6 @@ def count_ok(pieces: int, counted: int | None) -> bool | None:
     return abs(pieces - counted) <= max(1.0, 0.25 * counted)
 
 
-def _plane_basis(normal: np.ndarray) -> np.ndarray:
-    """``(3, 2)`` orthonormal in-plane axes of a plane with unit ``normal``."""
-    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(normal, helper)
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(normal, e1)], axis=1)
-
-
 def table_band_mask(
     depth: np.ndarray,
     intrinsics: CameraIntrinsics,
@@ -222,7 +214,7 @@ def table_band_mask(
         return out
     table_label = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     table = labels[v, u] == table_label
-    basis = _plane_basis(plane[:3])
+    basis = plane_basis(plane[:3])
     flat = points @ basis  # (N, 2) drops onto the plane, in-plane coordinates
     try:
         hull = ConvexHull(flat[table])

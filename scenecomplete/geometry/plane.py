@@ -161,3 +161,17 @@ def plane_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     nb = np.asarray(b, dtype=np.float64)[:3]
     cosine = na @ nb / (np.linalg.norm(na) * np.linalg.norm(nb))
     return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+
+
+def plane_basis(normal: np.ndarray) -> np.ndarray:
+    """``(3, 2)`` orthonormal in-plane axes of a plane with unit ``(3,)`` ``normal``.
+
+    The first axis is ``normal x e`` for the camera axis ``e`` least aligned with the normal
+    (x, or y when the normal is nearly x), the second ``normal x first``: deterministic, so
+    rasters in plane coordinates are reproducible.
+    """
+    normal = np.asarray(normal, dtype=np.float64)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    first = np.cross(normal, helper)
+    first /= np.linalg.norm(first)
+    return np.stack([first, np.cross(normal, first)], axis=1)

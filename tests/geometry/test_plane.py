@@ -11,6 +11,7 @@ from scenecomplete.geometry.plane import (
     fit_plane_ransac,
     orient_plane,
     plane_angle_deg,
+    plane_basis,
     signed_distance,
 )
 
@@ -120,3 +121,12 @@ def test_ransac_rejects_bad_parameters(kwargs, match):
 def test_ransac_rejects_degenerate_points():
     with pytest.raises(ValueError):
         fit_plane_ransac(np.zeros((20, 3)), np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("normal", [(0.0, 0.0, -1.0), (1.0, 0.0, 0.0), (0.0, -0.7071, -0.7071)])
+def test_plane_basis_is_orthonormal_and_in_the_plane(normal):
+    normal = np.asarray(normal) / np.linalg.norm(normal)
+    basis = plane_basis(normal)
+    assert basis.shape == (3, 2)
+    np.testing.assert_allclose(basis.T @ basis, np.eye(2), atol=1e-12)
+    np.testing.assert_allclose(normal @ basis, 0.0, atol=1e-12)

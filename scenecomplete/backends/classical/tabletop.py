@@ -59,7 +59,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy import ndimage
 
 from scenecomplete.geometry.camera import pixel_rays
-from scenecomplete.geometry.plane import fit_plane_ransac, signed_distance
+from scenecomplete.geometry.plane import fit_plane_ransac, plane_basis, signed_distance
 from scenecomplete.model import RGBDFrame
 
 
@@ -668,11 +668,7 @@ def _over_table(
     table is not taken for an object; an object must also lie mostly within the shrunk table,
     which drops a wall standing right at the table's edge.
     """
-    normal = plane[:3]
-    e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(normal, e1)
-    basis = np.stack([e1, e2], axis=1).astype(np.float32)  # (3, 2)
+    basis = plane_basis(plane[:3]).astype(np.float32)  # (3, 2)
     if len(table) < 3:
         return valid.copy(), valid.copy()
     table_xy = np.einsum("ni,ij->nj", table[:: max(1, len(table) // 20000)], basis)
