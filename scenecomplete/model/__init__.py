@@ -17,7 +17,7 @@ from scenecomplete.model.objects import (
     Provenance,
 )
 from scenecomplete.model.pose import Pose
-from scenecomplete.model.scene import SceneManifest, SceneStatus, StageTiming
+from scenecomplete.model.scene import SceneFailure, SceneManifest, SceneStatus, StageTiming
 
 __all__ = [
     "ArtifactRef",
@@ -33,6 +33,7 @@ __all__ = [
     "Pose",
     "Provenance",
     "RGBDFrame",
+    "SceneFailure",
     "SceneManifest",
     "SceneSample",
     "SceneStatus",

@@ -31,6 +31,22 @@ class StageTiming(BaseModel):
     calls: int = Field(default=1, ge=0)
 
 
+class SceneFailure(BaseModel):
+    """Where and why a scene failed, as far as it is known (a failed manifest carries one)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    stage: str | None = Field(default=None, description="The step that raised: read, ingest, a stage name, or export.")
+    object_index: int | None = Field(default=None, description="The object that step worked on, if it was per object.")
+    seed: int | None = Field(default=None, description="The hypothesis seed that step worked on, if any.")
+    error: str = Field(description="The exception's type, e.g. 'InputError' or 'ZeroDivisionError'.")
+    message: str = Field(description="The exception's message, one line.")
+    expected: bool = Field(
+        default=True, description="False when the error is not one the library raises on purpose (likely a bug)."
+    )
+    traceback: str = Field(default="", description="The traceback of an unexpected error, for a bug report.")
+
+
 class SceneManifest(BaseModel):
     """Committed last: a scene's result exists exactly when its manifest does."""
 
@@ -52,4 +68,5 @@ class SceneManifest(BaseModel):
     timings: tuple[StageTiming, ...] = ()
     message: str = Field(default="", description="Why a scene is empty or failed; warnings.")
     metrics: dict[str, Any] = Field(default_factory=dict, description="Evaluation metrics, if any.")
+    failure: SceneFailure | None = Field(default=None, description="A failed scene's stage, object, seed and error.")
     created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc))

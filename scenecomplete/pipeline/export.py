@@ -15,6 +15,7 @@ from scenecomplete.model import (
     MeshHypothesis,
     PlacedObject,
     Provenance,
+    SceneFailure,
     SceneManifest,
     SceneStatus,
     StageTiming,
@@ -140,13 +141,20 @@ def commit_scene(
 
 
 def commit_failure(
-    store: ArtifactStore, scene_id: str, config: PipelineConfig, message: str, frame_ref: FrameRef | None = None
+    store: ArtifactStore,
+    scene_id: str,
+    config: PipelineConfig,
+    message: str,
+    frame_ref: FrameRef | None = None,
+    *,
+    failure: SceneFailure | None = None,
 ) -> SceneManifest | None:
     """Commit a failed manifest with its reason, unless a good result exists (a failed rerun
     never hides one); returns what was committed, or None.
 
     It names no files: the steps a failed scene finished stay in the store under their own keys
     (a rerun reuses them), but nothing under the scene's folder claims to be its result.
+    ``failure`` is the structured account (stage, object, seed, error) kept beside ``message``.
     """
     existing = store.read_manifest(scene_id)
     if existing is not None and existing.status is not SceneStatus.FAILED:
@@ -158,6 +166,7 @@ def commit_failure(
         profile=config.profile,
         stages=stage_provenance(config),
         message=message[:4000],
+        failure=failure,
     )
     store.commit_manifest(manifest)
     return manifest
