@@ -12,8 +12,11 @@ such folders (one scene each). There is no ground truth in this layout.
 
 from __future__ import annotations
 
+import hashlib
 import re
 import threading
+import unicodedata
+from collections import Counter
 
 import fsspec
 
@@ -56,6 +59,47 @@ def sanitise_scene_id(folder_name: str, source: str) -> str:
             "letter or digit",
         )
     return check_scene_id(candidate, source)
+
+
+def assign_scene_ids(folder_names: list[str]) -> dict[str, str]:
+    """A distinct scene id for every folder name, so one odd folder never stops a dataset.
+
+    A name that is a valid id is its own id. Otherwise it is sanitised (``"my scene (1)"`` ->
+    ``"my_scene_1"``), and where that meets another folder's id, or no letter or digit is left
+    (``"日本語"``, ``"(!)"``), a digest of the name tells them apart: ``"my_scene_1-3fa2b9c0"``,
+    ``"scene-0c1d2e3f"``. A suffix rather than an error or a listing order: each id depends
+    only on its folder's name and on which names collide, so it is the same on every machine
+    and every rerun (a committed scene is found again), and the frame's source URL in the
+    manifest names the folder.
+    """
+    sanitised = {name: _sanitised_or_none(name) for name in folder_names}
+    taken = [candidate for candidate in sanitised.values() if candidate is not None]
+    ids: dict[str, str] = {}
+    for name in folder_names:
+        candidate = sanitised[name]
+        if candidate is None:
+            candidate = f"scene-{_name_digest(name)}"
+        elif candidate != name and taken.count(candidate) > 1:
+            candidate = f"{candidate[:190]}-{_name_digest(name)}"
+        ids[name] = candidate
+    # A digest can only meet a folder literally named like it (or, vanishingly, another digest).
+    counts = Counter(ids.values())
+    for name, scene_id in ids.items():
+        if counts[scene_id] > 1 and scene_id != name:
+            ids[name] = f"{(sanitised[name] or 'scene')[:160]}-{_name_digest(name, 32)}"
+    return ids
+
+
+def _sanitised_or_none(folder_name: str) -> str | None:
+    try:
+        return sanitise_scene_id(folder_name, folder_name)
+    except InputError:
+        return None
+
+
+def _name_digest(folder_name: str, length: int = 8) -> str:
+    # NFC first: macOS stores names decomposed, Linux as typed; both must give one id.
+    return hashlib.sha256(unicodedata.normalize("NFC", folder_name).encode()).hexdigest()[:length]
 
 
 def _is_frame_folder(names: set[str]) -> bool:
@@ -108,23 +152,13 @@ class UpstreamReader(DatasetReader):
         children = list_children(self.fs, self.root)
         if _is_frame_folder({name for name, is_dir in children if not is_dir}):
             folder_name = self.root.rstrip("/").rsplit("/", 1)[-1]
-            return {sanitise_scene_id(folder_name, self.url): self.url}
-        folders: dict[str, str] = {}
-        for name, is_dir in children:
-            if not is_dir:
-                continue
-            if not _is_frame_folder({n for n, d in list_children(self.fs, f"{self.root}/{name}") if not d}):
-                continue
-            folder_url = join_url(self.url, name)
-            scene_id = sanitise_scene_id(name, folder_url)
-            if scene_id in folders:
-                raise InputError(
-                    folder_url,
-                    f"folder name gives scene id {scene_id!r}, the same as {folders[scene_id]}; "
-                    "rename one of them",
-                )
-            folders[scene_id] = folder_url
-        return folders
+            return {assign_scene_ids([folder_name])[folder_name]: self.url}
+        names = [
+            name
+            for name, is_dir in children
+            if is_dir and _is_frame_folder({n for n, d in list_children(self.fs, f"{self.root}/{name}") if not d})
+        ]
+        return {scene_id: join_url(self.url, name) for name, scene_id in assign_scene_ids(names).items()}
 
     def scene_ids(self) -> list[str]:
         return sorted(self._scene_folders())

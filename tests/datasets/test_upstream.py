@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -156,27 +158,49 @@ class TestExceptions:
             UpstreamReader(str(upstream_collection)).read("c")
         assert caught.value.source == str(upstream_collection)
 
-    def test_single_folder_name_that_cannot_be_an_id(self, tmp_path, frame, write_upstream_folder):
+    def test_single_folder_name_that_cannot_be_an_id_is_named_by_a_digest(self, tmp_path, frame, write_upstream_folder):
         folder = write_upstream_folder(tmp_path / "---", frame)
         reader = UpstreamReader(str(folder))
-        with pytest.raises(InputError, match="cannot be made into a scene id") as caught:
-            reader.scene_ids()
-        assert caught.value.source == str(folder)
-        with pytest.raises(InputError, match="cannot be made into a scene id"):
-            reader.read("x")
+        [scene_id] = reader.scene_ids()
+        assert re.fullmatch(r"scene-[0-9a-f]{8}", scene_id)
+        assert reader.read(scene_id).frame.source == str(folder)
 
-    def test_subfolder_name_that_cannot_be_an_id(self, upstream_collection, frame, write_upstream_folder):
+    def test_a_subfolder_name_with_no_letter_to_keep_is_named_by_a_digest(self, upstream_collection, frame, write_upstream_folder):
         write_upstream_folder(upstream_collection / "(!)", frame)
-        with pytest.raises(InputError, match="cannot be made into a scene id") as caught:
-            UpstreamReader(str(upstream_collection)).scene_ids()
-        assert caught.value.source.endswith("(!)")
+        write_upstream_folder(upstream_collection / "日本語", frame)
+        ids = UpstreamReader(str(upstream_collection)).scene_ids()
+        digests = [i for i in ids if i.startswith("scene-")]
+        assert len(digests) == 2 and ids == sorted(["a", "b", "my_scene_1", *digests])
+        # The id depends on the name alone: the same folder gets it again, whatever else is listed.
+        assert digests == [i for i in UpstreamReader(str(upstream_collection)).scene_ids() if i.startswith("scene-")]
 
-    def test_colliding_sanitised_names(self, upstream_collection):
+    def test_colliding_sanitised_names_are_told_apart_by_a_digest(self, upstream_collection):
         import shutil
 
         shutil.copytree(upstream_collection / "my scene (1)", upstream_collection / "my_scene_1")
-        with pytest.raises(InputError, match="same as"):
-            UpstreamReader(str(upstream_collection)).scene_ids()
+        reader = UpstreamReader(str(upstream_collection))
+        ids = reader.scene_ids()
+        # The folder already named like the id keeps it; the sanitised one gets a suffix.
+        assert "my_scene_1" in ids and reader.read("my_scene_1").frame.source.endswith("/my_scene_1")
+        [other] = [i for i in ids if i.startswith("my_scene_1-")]
+        assert reader.read(other).frame.source.endswith("my scene (1)")
+
+    @pytest.mark.parametrize(
+        ("names", "expected"),
+        [
+            (["a b", "a_b"], {"a_b": "a_b"}),  # the exact name keeps its id
+            (["a b", "a  b"], {}),  # neither is exact: both get a suffix
+            (["é9", "9"], {"9": "9"}),
+        ],
+    )
+    def test_assigned_ids_are_distinct_and_exact_names_keep_theirs(self, names, expected):
+        from scenecomplete.datasets.upstream import assign_scene_ids
+        from scenecomplete.validation import check_scene_id
+
+        ids = assign_scene_ids(names)
+        assert len(set(ids.values())) == len(names)
+        assert all(check_scene_id(i, "test") == i for i in ids.values())
+        assert {name: i for name, i in ids.items() if name == i} == expected
 
     def test_missing_dataset_path(self, tmp_path):
         with pytest.raises(InputError, match="does not exist"):
