@@ -28,6 +28,14 @@ class InputError(SceneCompleteError, ValueError):
         super().__init__(f"{self.source}: {problem}")
 
 
+class LimitExceeded(InputError):
+    """An input would cost more than a configured cap allows (image pixels, file bytes, voxels).
+
+    Raised before the allocation it guards, so an oversized input fails with this message and
+    never with a ``MemoryError``. The message names the cap's setting.
+    """
+
+
 class ConfigError(SceneCompleteError, ValueError):
     """A configuration value is invalid or names something that does not exist."""
 
@@ -60,6 +68,14 @@ class TransientError(SceneCompleteError, RuntimeError):
 
 class StorageError(TransientError):
     """Reading or writing the artifact store failed for a reason outside the data itself."""
+
+
+class ArtifactCorrupted(StorageError):
+    """A stored artifact's bytes are not what was recorded (changed, truncated, unparsable).
+
+    A subclass of :class:`StorageError`, which callers already catch; a cached step result that
+    raises it is recomputed rather than retried.
+    """
 
 
 class ArtifactNotFound(SceneCompleteError, KeyError):

@@ -52,8 +52,13 @@ class SceneManifest(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    schema_version: int = 1
+    schema_version: int = Field(default=2, description="2: files under a version folder; 1: in the scene folder.")
     scene_id: str
+    version: str | None = Field(
+        default=None,
+        description="Version folder scenes/<scene_id>/v/<version>/ that holds every file named here; "
+        "None for a failed scene (no files) and for schema 1.",
+    )
     status: SceneStatus
     frame: FrameRef | None = None
     profile: str = Field(description="Profile name, or 'custom' for a mix of backends.")

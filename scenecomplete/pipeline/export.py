@@ -1,7 +1,10 @@
 """Writing a scene's result: per-object meshes, scene.glb, poses.json, a preview, the manifest.
 
-The manifest is committed last and names every file with its hash, so a crash at any point
-leaves either the previous committed result or none — never one that looks complete.
+A commit writes its files under a version folder of its own (``scenes/<id>/v/<version>/``) and
+then installs the manifest, which names exactly those files with their hashes. A crash at any
+point leaves the previous committed result intact, or none — never one that looks complete, and
+never a file of an earlier run that the manifest still reaches. A commit that fails removes its
+version folder; one killed outright leaves it to the store's garbage collection.
 """
 
 from __future__ import annotations
@@ -58,8 +61,58 @@ def commit_scene(
     message: str,
     timings: Sequence[StageTiming],
 ) -> SceneManifest:
-    """Write the chosen scene's files, then commit its manifest."""
+    """Write the chosen scene's files under a fresh version folder, then commit its manifest."""
     scene = frame_ref.scene_id
+    version = store.new_scene_version()
+    try:
+        manifest = _write_scene(
+            store, version, frame_ref, config, segmentation, registered, selection, status, message, timings
+        )
+    except BaseException:
+        _discard(store, scene, version)
+        raise
+    try:
+        store.commit_manifest(manifest)
+    except BaseException:
+        # The install may have landed before the error (an interrupt during the cleanup after
+        # it): then the version is the scene's result and must stay.
+        if not _names_version(store, scene, version):
+            _discard(store, scene, version)
+        raise
+    return manifest
+
+
+def _discard(store: ArtifactStore, scene_id: str, version: str) -> None:
+    try:
+        store.remove_version(scene_id, version)
+    except Exception:  # noqa: BLE001 - the first error is the one to report; the store's GC removes the rest
+        pass
+
+
+def _names_version(store: ArtifactStore, scene_id: str, version: str) -> bool:
+    try:
+        current = store.read_manifest(scene_id)
+    except Exception:  # noqa: BLE001 - unknown: keep the files, the store's GC decides later
+        return True
+    return current is not None and current.version == version
+
+
+def _write_scene(
+    store: ArtifactStore,
+    version: str,
+    frame_ref: FrameRef,
+    config: PipelineConfig,
+    segmentation: SegmentResult,
+    registered: Sequence[RegisterResult],
+    selection: SelectResult | None,
+    status: SceneStatus,
+    message: str,
+    timings: Sequence[StageTiming],
+) -> SceneManifest:
+    scene = frame_ref.scene_id
+
+    def key(name: str) -> str:
+        return store.version_key(scene, version, name)
     by_key = {(r.object_index, r.seed): r for r in registered}
     generate = config.stage("generate")
     objects: list[PlacedObject] = []
@@ -91,7 +144,7 @@ def commit_scene(
         )
         best = by_key[(index, order[0])]
         mesh = store.get_mesh(best.mesh)
-        files[f"mesh/{index}"] = store.put_mesh(store.scene_key(scene, f"objects/obj_{index:03d}.ply"), mesh)
+        files[f"mesh/{index}"] = store.put_mesh(key(f"objects/obj_{index:03d}.ply"), mesh)
         objects.append(
             PlacedObject(
                 object_index=index,
@@ -105,7 +158,7 @@ def commit_scene(
         chosen_meshes.append((index, mask.prompt.text, mesh, best.pose.as_matrix()))
 
     files["poses"] = store.put_json(
-        store.scene_key(scene, "poses.json"),
+        key("poses.json"),
         {
             "scene_id": scene,
             "frame": "camera (OpenCV: x right, y down, z forward), metres; pose = object-to-camera",
@@ -113,7 +166,7 @@ def commit_scene(
                 {
                     "index": placed.object_index,
                     "prompt": placed.prompt.text,
-                    "mesh": store.scene_key(scene, f"objects/obj_{placed.object_index:03d}.ply"),
+                    "mesh": key(f"objects/obj_{placed.object_index:03d}.ply"),
                     "pose": [list(row) for row in placed.pose.matrix],
                     "score": placed.hypotheses[0].score if placed.hypotheses else None,
                 }
@@ -121,12 +174,11 @@ def commit_scene(
             ],
         },
     )
-    files["scene_glb"] = store.put_bytes(
-        store.scene_key(scene, "scene.glb"), scene_glb(chosen_meshes), "model/gltf-binary"
-    )
-    files["preview"] = store.put_image(store.scene_key(scene, "preview.png"), preview_image(store, frame_ref, chosen_meshes))
-    manifest = SceneManifest(
+    files["scene_glb"] = store.put_bytes(key("scene.glb"), scene_glb(chosen_meshes), "model/gltf-binary")
+    files["preview"] = store.put_image(key("preview.png"), preview_image(store, frame_ref, chosen_meshes))
+    return SceneManifest(
         scene_id=scene,
+        version=version,
         status=status,
         frame=frame_ref,
         profile=config.profile,
@@ -136,8 +188,6 @@ def commit_scene(
         timings=tuple(timings),
         message=message,
     )
-    store.commit_manifest(manifest)
-    return manifest
 
 
 def commit_failure(
@@ -156,9 +206,6 @@ def commit_failure(
     (a rerun reuses them), but nothing under the scene's folder claims to be its result.
     ``failure`` is the structured account (stage, object, seed, error) kept beside ``message``.
     """
-    existing = store.read_manifest(scene_id)
-    if existing is not None and existing.status is not SceneStatus.FAILED:
-        return None
     manifest = SceneManifest(
         scene_id=scene_id,
         status=SceneStatus.FAILED,
@@ -168,8 +215,12 @@ def commit_failure(
         message=message[:4000],
         failure=failure,
     )
-    store.commit_manifest(manifest)
-    return manifest
+    # Decided inside the manifest's compare-and-swap, so a good result that a concurrent run
+    # commits between a look and the write is never replaced.
+    installed = store.commit_manifest(
+        manifest, replace_if=lambda existing: existing is None or existing.status is SceneStatus.FAILED
+    )
+    return manifest if installed is not None else None
 
 
 def scene_glb(meshes: Sequence[tuple[int, str, object, np.ndarray]]) -> bytes:

@@ -3,19 +3,35 @@
 Layout under the store's root URL::
 
     artifacts/<stage>/<backend>/<digest>/<name>   one computation's outputs (see keys.py)
+    artifacts/<stage>/<backend>/<digest>/result.json + result.sha256   a step's result, checked
     inputs/<sha256>.<ext>                          frames copied in, by content
     scenes/<scene_id>/manifest.json                written last: the scene exists iff this does
-    scenes/<scene_id>/{scene.glb, poses.json, preview.png, objects/...}
+    scenes/<scene_id>/v/<version>/{scene.glb, poses.json, preview.png, objects/...}
 
 Every write is atomic: a reader sees the whole new object or the old one, never a prefix.
 On a local filesystem that is a temporary file renamed into place; on object stores a single
 PUT (or a completed multipart upload) is atomic by the protocol.
+
+A scene's files are written under a fresh version folder that no other commit uses, and the
+manifest, installed last, names only the files of its own version. Whichever of two concurrent
+commits installs last therefore leaves a manifest whose hashes match, with no lock needed for
+that; the install is still a compare-and-swap where the filesystem offers one (a lock file on
+local disks, a conditional PUT on S3), so that the version a commit replaced is known exactly
+and removed. Versions that no manifest names (a commit killed half-way) are removed by the next
+commit of the scene once they are older than :data:`ORPHAN_AGE_S`. See docs/storage.md.
 """
 
 from __future__ import annotations
 
+import errno
+import logging
 import os
+import threading
+import time
 import uuid
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from datetime import datetime, timezone
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import fsspec
@@ -23,7 +39,7 @@ import numpy as np
 from fsspec.implementations.local import LocalFileSystem
 from pydantic import BaseModel
 
-from scenecomplete.errors import ArtifactNotFound, StorageError
+from scenecomplete.errors import ArtifactCorrupted, ArtifactNotFound, StorageError
 from scenecomplete.model import ArtifactRef, SceneManifest
 from scenecomplete.storage import codecs
 from scenecomplete.storage.keys import check_relative_key, sha256_bytes
@@ -36,6 +52,19 @@ if TYPE_CHECKING:
 ModelT = TypeVar("ModelT", bound=BaseModel)
 
 MANIFEST_NAME = "manifest.json"
+VERSIONS_DIR = "v"
+# Held around a local manifest install; a dot name, so listings skip it.
+LOCK_NAME = ".manifest.lock"
+# A version folder no manifest names is a commit in progress or one that died. Commits take
+# seconds; an hour leaves room for a slow store and clocks of different machines a little apart.
+ORPHAN_AGE_S = 3600.0
+_INSTALL_ATTEMPTS = 50
+
+log = logging.getLogger(__name__)
+
+# memory:// lives in this process, so a process-wide lock per scene is a true compare-and-swap.
+_memory_locks: dict[str, threading.Lock] = {}
+_memory_locks_guard = threading.Lock()
 
 # Errors from the filesystem layer that say nothing about the data: worth a retry. s3fs lets
 # botocore's connection errors through unwrapped, and they are not OSErrors.
@@ -104,11 +133,17 @@ class ArtifactStore:
                 directory = os.path.dirname(path)
                 os.makedirs(directory, exist_ok=True)
                 temporary = os.path.join(directory, f".{os.path.basename(path)}.{uuid.uuid4().hex}.partial")
-                with open(temporary, "wb") as handle:
-                    handle.write(data)
-                    handle.flush()
-                    os.fsync(handle.fileno())
-                os.replace(temporary, path)
+                try:
+                    with open(temporary, "wb") as handle:
+                        handle.write(data)
+                        handle.flush()
+                        os.fsync(handle.fileno())
+                    os.replace(temporary, path)
+                except BaseException:
+                    # A full disk or an interrupt must not leave a hidden file nobody removes.
+                    with _suppress_os_error():
+                        os.remove(temporary)
+                    raise
             else:
                 self.fs.pipe_file(path, data)
         except PermissionError:
@@ -127,7 +162,7 @@ class ArtifactStore:
         except _TRANSIENT as error:
             raise StorageError(f"cannot read {self.uri(key)}: {error}") from error
         if isinstance(key_or_ref, ArtifactRef) and sha256_bytes(data) != key_or_ref.sha256:
-            raise StorageError(
+            raise ArtifactCorrupted(
                 f"{self.uri(key)} does not match its recorded hash: it was changed after it was written"
             )
         return data
@@ -213,26 +248,253 @@ class ArtifactStore:
     def scene_key(self, scene_id: str, name: str) -> str:
         return check_relative_key(f"{self.scene_prefix(scene_id)}/{name}")
 
-    def commit_manifest(self, manifest: SceneManifest) -> ArtifactRef:
-        """Write a scene's manifest — the last write of a scene, after every file it names.
+    @staticmethod
+    def new_scene_version() -> str:
+        """A version id no other commit uses: the UTC time it was made (its age is read from it)
+        and 64 random bits."""
+        return f"{datetime.now(timezone.utc):%Y%m%dT%H%M%S%fZ}-{uuid.uuid4().hex[:16]}"
 
-        Refuses to commit a manifest naming a file the store does not hold.
+    def version_prefix(self, scene_id: str, version: str) -> str:
+        """``scenes/<scene_id>/v/<version>``: the folder one commit writes a scene's files into."""
+        return self.scene_key(scene_id, f"{VERSIONS_DIR}/{version}")
+
+    def version_key(self, scene_id: str, version: str, name: str) -> str:
+        return check_relative_key(f"{self.version_prefix(scene_id, version)}/{name}")
+
+    def commit_manifest(
+        self, manifest: SceneManifest, *, replace_if: Callable[[SceneManifest | None], bool] | None = None
+    ) -> ArtifactRef | None:
+        """Install a scene's manifest — the last write of a scene, after every file it names.
+
+        Refuses a manifest naming a file the store does not hold, or (for a versioned manifest)
+        a file outside its own version folder. ``replace_if`` is asked, inside the
+        compare-and-swap, whether the manifest in place may be replaced; when it says no,
+        nothing is written and None is returned. After the install the version it replaced is
+        removed, and so are orphaned versions older than :data:`ORPHAN_AGE_S`.
         """
         for role, ref in manifest.files.items():
             if not self.exists(ref.key):
                 raise StorageError(f"manifest of {manifest.scene_id} names {role}={ref.key}, which is not stored")
-        return self.put_model(self.scene_key(manifest.scene_id, MANIFEST_NAME), manifest)
+        if manifest.version is not None:
+            own = self.version_prefix(manifest.scene_id, manifest.version) + "/"
+            for role, ref in manifest.files.items():
+                if not ref.key.startswith(own):
+                    raise StorageError(
+                        f"manifest of {manifest.scene_id} version {manifest.version} names {role}={ref.key}, "
+                        "which is outside its version folder"
+                    )
+        key = self.scene_key(manifest.scene_id, MANIFEST_NAME)
+        data = manifest.model_dump_json(indent=2).encode()
+        replaced, ref = self._install(key, data, manifest.scene_id, replace_if)
+        if ref is None:
+            return None
+        self._remove_replaced(replaced, manifest)
+        try:
+            self.collect_garbage(manifest.scene_id)
+        except StorageError as error:  # the commit has landed; what is left is found next time
+            log.warning("%s", error)
+        return ref
 
     def read_manifest(self, scene_id: str) -> SceneManifest | None:
-        """The committed manifest of a scene, or None if the scene was never committed."""
+        """The committed manifest of a scene, or None if the scene was never committed.
+
+        Raises:
+            ArtifactCorrupted: a manifest is there but is not one (truncated, edited by hand).
+        """
         key = self.scene_key(scene_id, MANIFEST_NAME)
         try:
-            return self.get_model(key, SceneManifest)
+            data = self.get_bytes(key)
         except ArtifactNotFound:
             return None
+        manifest = _parse_manifest(data)
+        if manifest is None:
+            raise ArtifactCorrupted(f"{self.uri(key)} is not a readable scene manifest: rerun the scene to replace it")
+        return manifest
 
     def committed_scenes(self) -> list[str]:
         """Scene ids that have a committed manifest."""
         return sorted(
             key.split("/")[1] for key in self.list("scenes") if key.endswith(f"/{MANIFEST_NAME}") and key.count("/") == 2
         )
+
+    def remove_version(self, scene_id: str, version: str) -> None:
+        """Delete one version folder of a scene (a commit that failed, or one that was replaced)."""
+        self._remove_tree(self.version_prefix(scene_id, version))
+
+    def collect_garbage(self, scene_id: str, older_than_s: float = ORPHAN_AGE_S) -> list[str]:
+        """Remove the scene's version folders that its manifest does not name and that are older
+        than ``older_than_s``, and (locally) temporary files as old; returns the versions removed.
+
+        Younger unnamed versions are left alone: they may be commits still writing their files.
+        """
+        try:
+            current = self.read_manifest(scene_id)
+        except ArtifactCorrupted:
+            current = None
+        keep = current.version if current is not None else None
+        base = self.path(self.scene_key(scene_id, VERSIONS_DIR))
+        try:
+            entries = self.fs.ls(base, detail=False)
+        except FileNotFoundError:
+            entries = []
+        except _TRANSIENT as error:
+            raise StorageError(f"cannot list {self.uri(self.scene_key(scene_id, VERSIONS_DIR))}: {error}") from error
+        now = time.time()
+        removed = []
+        for entry in entries:
+            version = entry.rstrip("/").rsplit("/", 1)[-1]
+            made = _version_time(version)
+            if version == keep or made is None or now - made < older_than_s:
+                continue
+            self.remove_version(scene_id, version)
+            removed.append(version)
+        if self._local:
+            for folder, _, names in os.walk(self.path(self.scene_prefix(scene_id))):
+                for name in names:
+                    path = os.path.join(folder, name)
+                    with _suppress_os_error():
+                        if name.endswith(".partial") and now - os.path.getmtime(path) >= older_than_s:
+                            os.remove(path)
+        return removed
+
+    # ------------------------------------------------------------------ manifest install
+    def _install(
+        self, key: str, data: bytes, scene_id: str, replace_if: Callable[[SceneManifest | None], bool] | None
+    ) -> tuple[SceneManifest | None, ArtifactRef | None]:
+        """Compare-and-swap of a manifest: returns the manifest it replaced and the new reference
+        (None when ``replace_if`` refused)."""
+        protocol = fsspec.core.split_protocol(self.url)[0]
+        if self._local or protocol == "memory":
+            with self._scene_lock(scene_id):
+                try:
+                    existing = _parse_manifest(self.get_bytes(key))
+                except ArtifactNotFound:
+                    existing = None
+                if replace_if is not None and not replace_if(existing):
+                    return existing, None
+                return existing, self.put_bytes(key, data, "application/json")
+        conditional = protocol in ("s3", "s3a")
+        for _ in range(_INSTALL_ATTEMPTS):
+            etag, current = self._read_with_etag(key)
+            existing = None if current is None else _parse_manifest(current)
+            if replace_if is not None and not replace_if(existing):
+                return existing, None
+            if not conditional:
+                # No compare-and-swap here: the last install wins, and it names only its own files.
+                return existing, self.put_bytes(key, data, "application/json")
+            condition = {"IfNoneMatch": "*"} if etag is None else {"IfMatch": etag}
+            try:
+                self.fs.pipe_file(self.path(key), data, **condition)
+            except PermissionError:
+                raise
+            except Exception as error:  # noqa: BLE001 - s3fs translates some 412s, lets others through
+                if _precondition_failed(error):
+                    time.sleep(0.01 + 0.05 * np.random.default_rng().random())  # another commit won; look again
+                    continue
+                if isinstance(error, _TRANSIENT):
+                    raise StorageError(f"cannot write {self.uri(key)}: {error}") from error
+                raise
+            return existing, ArtifactRef(key=key, sha256=sha256_bytes(data), media_type="application/json", size=len(data))
+        raise StorageError(f"{self.uri(key)} kept changing under {_INSTALL_ATTEMPTS} commits in a row; rerun the scene")
+
+    def _read_with_etag(self, key: str) -> tuple[str | None, bytes | None]:
+        """The object's ETag, then its bytes. Read in that order, a condition on the ETag can only
+        fail if the bytes are newer than it, never pass for bytes it does not describe."""
+        path = self.path(key)
+        try:
+            etag = self.fs.info(path).get("ETag")
+            return etag, self.fs.cat_file(path)
+        except FileNotFoundError:
+            return None, None
+        except _TRANSIENT as error:
+            raise StorageError(f"cannot read {self.uri(key)}: {error}") from error
+
+    @contextmanager
+    def _scene_lock(self, scene_id: str) -> Iterator[None]:
+        """Exclusive install of one scene's manifest: ``flock`` on a lock file beside it (released
+        by the kernel if the holder dies, so there is no stale lock), or a lock in this process
+        for ``memory://``."""
+        if not self._local:
+            with _memory_locks_guard:
+                lock = _memory_locks.setdefault(f"{self.url}/{scene_id}", threading.Lock())
+            with lock:
+                yield
+            return
+        import fcntl
+
+        path = f"{self.path(self.scene_prefix(scene_id))}/{LOCK_NAME}"  # a dot name is no store key
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        descriptor = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(descriptor)  # closing releases the lock
+
+    def _remove_replaced(self, old: SceneManifest | None, new: SceneManifest) -> None:
+        """Delete what the manifest just replaced named, inside the scene's folder only."""
+        if old is None or (old.version is not None and old.version == new.version):
+            return
+        try:
+            if old.version is not None:
+                self.remove_version(old.scene_id, old.version)
+                return
+            # A manifest from before versioned commits named files directly in the scene folder;
+            # those, and stale object meshes of earlier runs beside them, are no longer anyone's.
+            prefix = self.scene_prefix(old.scene_id) + "/"
+            keep = {ref.key for ref in new.files.values()}
+            for key in self.list(self.scene_prefix(old.scene_id)):
+                relative = key[len(prefix) :]
+                if relative != MANIFEST_NAME and not relative.startswith(f"{VERSIONS_DIR}/") and key not in keep:
+                    self.delete(key)
+        except StorageError as error:  # the new manifest stands; a leftover is only disk space
+            log.warning("could not remove files replaced by the new manifest of %s: %s", new.scene_id, error)
+
+    def _remove_tree(self, key: str) -> None:
+        path = self.path(key)
+        try:
+            self.fs.rm(path, recursive=True)
+        except FileNotFoundError:
+            pass
+        except _TRANSIENT as error:
+            raise StorageError(f"cannot delete {self.uri(key)}: {error}") from error
+
+
+def _parse_manifest(data: bytes) -> SceneManifest | None:
+    try:
+        return SceneManifest.model_validate_json(data)
+    except ValueError:  # pydantic's ValidationError is a ValueError
+        return None
+
+
+def _version_time(version: str) -> float | None:
+    try:
+        return datetime.strptime(version.split("-", 1)[0], "%Y%m%dT%H%M%S%fZ").replace(tzinfo=timezone.utc).timestamp()
+    except ValueError:
+        return None  # not a version this store made: never removed
+
+
+def _precondition_failed(error: BaseException) -> bool:
+    """True when an S3 conditional PUT was refused (HTTP 412), however s3fs wrapped it."""
+    seen: BaseException | None = error
+    while seen is not None:
+        if isinstance(seen, FileExistsError):
+            return True
+        response = getattr(seen, "response", None)
+        if isinstance(response, dict):
+            code = str(response.get("Error", {}).get("Code", ""))
+            status = response.get("ResponseMetadata", {}).get("HTTPStatusCode")
+            if code in ("PreconditionFailed", "412") or status == 412:
+                return True
+        if isinstance(seen, OSError) and seen.errno == errno.EINVAL and "precondition" in str(seen).lower():
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+@contextmanager
+def _suppress_os_error() -> Iterator[None]:
+    try:
+        yield
+    except OSError:
+        pass
