@@ -15,6 +15,10 @@ class StepResult(BaseModel):
     digest: str = Field(description="Artifact digest of this computation (see storage.keys).")
     computed: bool = Field(default=True, description="False when the result came from the store.")
     seconds: float = Field(default=0.0, ge=0.0, description="Compute time when it was computed.")
+    checksum: str = Field(
+        default="",
+        description="In result.json only: SHA-256 of the stored result without this field (see steps.result_checksum).",
+    )
 
 
 class EnumerateResult(StepResult):

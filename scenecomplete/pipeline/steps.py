@@ -5,6 +5,11 @@ the inputs' content hashes, the backend's name, version and parameters, and the 
 returns the stored result if there is one. Otherwise it runs the backend, writes the outputs,
 and writes ``result.json`` last, so a step interrupted half-way is simply recomputed.
 
+A stored result is used only once checked: ``result.json`` carries a checksum of its own
+content, and every artifact it names must hash to what it records. A result that is missing a
+piece, truncated, edited, unparsable or names a changed artifact is recomputed with a warning;
+it is never used and never fatal.
+
 Every step takes an optional ``budget`` (the frame's deadline, see ``pipeline.budget``): a step
 that would compute checks it first; one that only reads its stored result does not, since that
 costs nothing. The budget is not an input of the computation and never enters its digest.
@@ -12,6 +17,9 @@ costs nothing. The budget is not an input of the computation and never enters it
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 import threading
 import time
 from collections import OrderedDict
@@ -19,8 +27,9 @@ from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 import numpy as np
+from pydantic import BaseModel
 
-from scenecomplete.errors import InputError
+from scenecomplete.errors import ArtifactCorrupted, ArtifactNotFound, InputError
 from scenecomplete.geometry.depth_filter import DEPTH_FILTER_VERSION, filter_depth
 from scenecomplete.model import ArtifactRef, FrameRef, ObjectMask, Pose, Provenance, RGBDFrame
 from scenecomplete.pipeline.budget import FrameBudget
@@ -42,6 +51,8 @@ from scenecomplete.storage import ArtifactStore, artifact_digest, artifact_key, 
 from scenecomplete.storage.codecs import encode_npy, encode_png
 
 ResultT = TypeVar("ResultT", bound=StepResult)
+
+log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------------------- backends
 
@@ -125,6 +136,52 @@ def is_stored(store: ArtifactStore, config: BackendConfig, *args: Any) -> bool:
     return store.exists(result_key(config, *args))
 
 
+def result_checksum(result: StepResult) -> str:
+    """SHA-256 of a result's content without its checksum field: sorted keys, floats as ``repr``,
+    so it does not depend on how pydantic spaces its JSON."""
+    document = result.model_dump(mode="json", exclude={"checksum"})
+    return hashlib.sha256(json.dumps(document, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _artifact_refs(value: Any) -> list[ArtifactRef]:
+    """Every artifact reference inside a result (fields, tuples, nested models such as masks)."""
+    if isinstance(value, ArtifactRef):
+        return [value]
+    if isinstance(value, BaseModel):
+        return [ref for name in type(value).model_fields for ref in _artifact_refs(getattr(value, name))]
+    if isinstance(value, (tuple, list)):
+        return [ref for item in value for ref in _artifact_refs(item)]
+    if isinstance(value, dict):
+        return [ref for item in value.values() for ref in _artifact_refs(item)]
+    return []
+
+
+def read_result(store: ArtifactStore, key: str, result_type: type[ResultT]) -> tuple[ResultT | None, str]:
+    """The stored result at ``key`` if it checks out, else None and why (empty: none stored).
+
+    Storage outages are raised (a retry may succeed); anything wrong with the data is a reason.
+    """
+    try:
+        data = store.get_bytes(key)
+    except ArtifactNotFound:
+        return None, ""
+    try:
+        result = result_type.model_validate_json(data)
+    except ValueError as error:  # pydantic's ValidationError, and bytes that are not UTF-8
+        first = str(error).splitlines()[0] if str(error) else type(error).__name__
+        return None, f"is not a readable {result_type.__name__} ({len(data)} bytes: {first})"
+    if not result.checksum:
+        return None, "has no checksum (written by an older version, or edited)"
+    if result.checksum != result_checksum(result):
+        return None, "does not match its checksum: it was changed after it was written"
+    for ref in _artifact_refs(result):
+        try:
+            store.get_bytes(ref)
+        except (ArtifactNotFound, ArtifactCorrupted) as error:
+            return None, f"names an artifact that is gone or changed ({error})"
+    return result.model_copy(update={"checksum": ""}), ""
+
+
 def _run_cached(
     store: ArtifactStore,
     config: BackendConfig,
@@ -135,14 +192,19 @@ def _run_cached(
 ) -> ResultT:
     digest = step_digest(config, *args)
     result_key = artifact_key(config.stage, config.name, digest, "result.json")
-    if store.exists(result_key):
-        return store.get_model(result_key, result_type).model_copy(update={"computed": False})
+    stored, problem = read_result(store, result_key, result_type)
+    if stored is not None:
+        return stored.model_copy(update={"computed": False})
+    if problem:
+        log.warning("%s %s; recomputing %s", store.uri(result_key), problem, config.stage)
     if budget is not None:
         budget.check(config.stage)
     started = time.perf_counter()
     result = compute(digest, lambda name: artifact_key(config.stage, config.name, digest, name))
-    result = result.model_copy(update={"digest": digest, "seconds": time.perf_counter() - started, "computed": True})
-    store.put_model(result_key, result)
+    result = result.model_copy(
+        update={"digest": digest, "seconds": time.perf_counter() - started, "computed": True, "checksum": ""}
+    )
+    store.put_model(result_key, result.model_copy(update={"checksum": result_checksum(result)}))
     return result
 
 
