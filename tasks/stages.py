@@ -32,7 +32,7 @@ from prefect import task
 
 from scenecomplete.pipeline import steps
 from scenecomplete.pipeline.budget import FrameBudget
-from scenecomplete.pipeline.executor import InProcessExecutor
+from scenecomplete.pipeline.executor import InProcessExecutor, failing_as
 from scenecomplete.pipeline.results import StepResult
 from scenecomplete.stages.registry import BackendConfig
 from tasks.retry import retry_options
@@ -104,7 +104,16 @@ class PrefectExecutor:
         self._retry = retry_options()
         self._submitted: list[Any] = []
 
-    def submit(self, stage: str, fn, *args: Any, label: str, budget: FrameBudget | None = None):
+    def submit(
+        self,
+        stage: str,
+        fn,
+        *args: Any,
+        label: str,
+        budget: FrameBudget | None = None,
+        object_index: int | None = None,
+        seed: int | None = None,
+    ):
         config: BackendConfig = args[1]
         options: dict[str, Any] = {"task_run_name": f"{stage}-{label}", **self._retry}
         tags = stage_tags(config)
@@ -157,12 +166,21 @@ class MeteredExecutor(InProcessExecutor):
         self._slot = slot
 
     def submit(
-        self, stage: str, fn: Callable[..., Any], *args: Any, label: str, budget: FrameBudget | None = None
+        self,
+        stage: str,
+        fn: Callable[..., Any],
+        *args: Any,
+        label: str,
+        budget: FrameBudget | None = None,
+        object_index: int | None = None,
+        seed: int | None = None,
     ) -> Any:
         store, config, *rest = args
+        where = {"label": label, "budget": budget, "object_index": object_index, "seed": seed}
         if not config.uses_gpu() or steps.is_stored(store, config, *rest):  # a stored result needs no GPU
-            return super().submit(stage, fn, *args, label=label, budget=budget)
+            return super().submit(stage, fn, *args, **where)
         if budget is not None:
-            budget.check(stage)  # before waiting for a GPU slot, which may take long
+            with failing_as(stage):
+                budget.check(stage)  # before waiting for a GPU slot, which may take long
         with self._slot():
-            return super().submit(stage, fn, *args, label=label, budget=budget)
+            return super().submit(stage, fn, *args, **where)

@@ -19,7 +19,7 @@ from scenecomplete.model import FrameRef, SceneManifest, SceneStatus, StageTimin
 from scenecomplete.pipeline import export, steps
 from scenecomplete.pipeline.budget import FrameBudget
 from scenecomplete.pipeline.config import PipelineConfig
-from scenecomplete.pipeline.executor import Executor
+from scenecomplete.pipeline.executor import Executor, failing_as
 from scenecomplete.pipeline.results import SegmentResult, StepResult
 from scenecomplete.storage import ArtifactStore
 
@@ -68,8 +68,10 @@ def _reconstruct(
         message = segmentation.message or "no objects were found on the table"
         log.warning("%s: %s; the reconstruction is empty", scene, message)
         timings = _timings([executor.result(enumerated), segmentation])
-        return export.commit_scene(store, frame_ref, config, segmentation, [], None, SceneStatus.EMPTY, message, timings)
-    _check_object_count(scene, segmentation, config)
+        with failing_as("export"):
+            return export.commit_scene(store, frame_ref, config, segmentation, [], None, SceneStatus.EMPTY, message, timings)
+    with failing_as("segment"):
+        _check_object_count(scene, segmentation, config)
     if segmentation.table_plane is None:
         log.warning("%s: no table plane found; reconstructing without table constraints", scene)
 
@@ -84,15 +86,15 @@ def _reconstruct(
             here = None if budget is None else budget.at(f"object {number} of {count}, seed {seed + 1} of {config.seeds}")
             inpainted = executor.submit(
                 "inpaint", steps.inpaint_object, store, stage("inpaint"), frame_ref, segmented, index, seed,
-                label=label, budget=here,
+                label=label, budget=here, object_index=index, seed=seed,
             )
             generated = executor.submit(
                 "generate", steps.generate_shape, store, stage("generate"), frame_ref, segmented, inpainted,
-                label=label, budget=here,
+                label=label, budget=here, object_index=index, seed=seed,
             )
             scaled = executor.submit(
                 "scale", steps.scale_shape, store, stage("scale"), frame_ref, segmented, inpainted, generated,
-                label=label, budget=here,
+                label=label, budget=here, object_index=index, seed=seed,
             )
             intermediate += [inpainted, generated, scaled]
             registered.append(
@@ -108,6 +110,8 @@ def _reconstruct(
                     scaled,
                     label=label,
                     budget=here,
+                    object_index=index,
+                    seed=seed,
                 )
             )
     selected = executor.submit(
@@ -118,9 +122,10 @@ def _reconstruct(
     selection = executor.result(selected)
     message = "" if segmentation.table_plane is not None else "no table plane found; reconstructed without table constraints"
     timings = _timings([executor.result(h) for h in intermediate] + results + [selection])
-    return export.commit_scene(
-        store, frame_ref, config, segmentation, results, selection, SceneStatus.COMPLETE, message, timings
-    )
+    with failing_as("export"):
+        return export.commit_scene(
+            store, frame_ref, config, segmentation, results, selection, SceneStatus.COMPLETE, message, timings
+        )
 
 
 def _check_object_count(scene: str, segmentation: SegmentResult, config: PipelineConfig) -> None:

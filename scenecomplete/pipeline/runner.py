@@ -6,7 +6,7 @@ import time
 
 from scenecomplete.model import RGBDFrame, SceneManifest
 from scenecomplete.pipeline.config import PipelineConfig
-from scenecomplete.pipeline.executor import InProcessExecutor
+from scenecomplete.pipeline.executor import InProcessExecutor, failing_as
 from scenecomplete.pipeline.graph import reconstruct_scene
 from scenecomplete.pipeline.steps import ingest_frame
 from scenecomplete.storage import ArtifactStore
@@ -25,5 +25,6 @@ def reconstruct_frame(
     """
     started_at = time.time()
     with InProcessExecutor(workers) as executor:
-        frame_ref = ingest_frame(store, frame, config.ingest)
+        with failing_as("ingest"):
+            frame_ref = ingest_frame(store, frame, config.ingest)
         return reconstruct_scene(frame_ref, config, store, executor, started_at=started_at)
