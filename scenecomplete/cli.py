@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import functools
+import io
+import logging
 import os
 import sys
-from typing import Annotated, Optional
+from collections.abc import Callable
+from typing import Annotated, Any, Optional
 
 import numpy as np
 import typer
+from typer.exceptions import TyperException
 from rich.console import Console
 from rich.table import Table
 
-from scenecomplete.errors import BudgetExceeded, SceneCompleteError
+from scenecomplete.errors import InputError, SceneCompleteError
 
 app = typer.Typer(
     name="scenecomplete",
@@ -25,22 +30,70 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-console = Console(stderr=True)
+# No markup: messages carry paths and file contents ("[/red]" in a cam_K.txt), printed as they are.
+console = Console(stderr=True, markup=False, highlight=False)
 DEFAULT_WORKERS = min(4, os.cpu_count() or 1)
-stdout = Console()
+stdout = Console(markup=False, highlight=False)
+
+EXIT_FAILED_SCENES = 1
+EXIT_ERROR = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a Ctrl-C
+_debug = False
 
 
 @app.callback()
-def _root() -> None:
+def _root(
+    debug: Annotated[bool, typer.Option("--debug", help="Show the traceback of an internal error.")] = False,
+) -> None:
     """Single-view 3D scene completion for robot manipulation (see --help of each command)."""
+    global _debug
+    _debug = debug
 
 
-def _fail(error: Exception) -> None:
-    console.print(f"[bold red]error:[/] {error}")
-    raise typer.Exit(code=2)
+def _say(text: str, style: str | None = None, out: Console | None = None) -> None:
+    """One line, never wrapped (a terminal's width must not split a message a script greps)."""
+    (out or console).print(text, style=style, soft_wrap=True)
+
+
+def _fail(error: BaseException) -> None:
+    from scenecomplete.pipeline.dataset import one_line
+
+    _say(f"error: {one_line(_error_text(error))}", "bold red")
+    raise typer.Exit(code=EXIT_ERROR)
+
+
+def _error_text(error: BaseException) -> str:
+    if isinstance(error, SceneCompleteError):
+        return str(error)
+    if isinstance(error, OSError) and error.strerror:
+        # "[Errno 20] Not a directory: '/out/x'" -> "/out/x: Not a directory"
+        return f"{error.filename}: {error.strerror}" if error.filename else error.strerror
+    return f"internal error: {type(error).__name__}: {error} (rerun with --debug for the traceback)"
+
+
+def _one_line_errors(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Every error a command meets ends it with one line and exit code 2, Ctrl-C with 130."""
+
+    @functools.wraps(command)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except (typer.Exit, typer.Abort, TyperException):
+            raise  # typer's own: usage errors and exit codes
+        except KeyboardInterrupt as interrupt:
+            # A dataset loop's interrupt says what it kept; a bare one has nothing to report.
+            _say(str(interrupt) or "interrupted", "bold red")
+            raise typer.Exit(code=EXIT_INTERRUPTED) from None
+        except Exception as error:  # noqa: BLE001 - the one place a command's error becomes a message
+            if _debug and not isinstance(error, SceneCompleteError):
+                raise
+            _fail(error)
+
+    return run
 
 
 @app.command()
+@_one_line_errors
 def inspect(
     path: Annotated[str, typer.Argument(help="Dataset root, scene folder, or fsspec URL.")],
     layout: Annotated[Optional[str], typer.Option(help="Reader to use (upstream, graspnet, bop); detected if omitted.")] = None,
@@ -53,16 +106,13 @@ def inspect(
     """
     from scenecomplete.datasets import open_dataset
 
-    try:
-        reader = open_dataset(path, layout)
-        scene_ids = reader.scene_ids()
-        stdout.print(f"[bold]{path}[/]: {reader.name} layout, {len(scene_ids)} frame(s)")
-        for scene_id in scene_ids[:limit]:
-            _describe(reader.read(scene_id))
-        if len(scene_ids) > limit:
-            stdout.print(f"... and {len(scene_ids) - limit} more (use --limit)")
-    except SceneCompleteError as error:
-        _fail(error)
+    reader = open_dataset(path, layout)
+    scene_ids = reader.scene_ids()
+    _say(f"{path}: {reader.name} layout, {len(scene_ids)} frame(s)", "bold", stdout)
+    for scene_id in scene_ids[:limit]:
+        _describe(reader.read(scene_id))
+    if len(scene_ids) > limit:
+        _say(f"... and {len(scene_ids) - limit} more (use --limit)", out=stdout)
 
 
 def _parse_overrides(values: list[str]) -> dict[str, object]:
@@ -78,6 +128,7 @@ def _parse_overrides(values: list[str]) -> dict[str, object]:
 
 
 @app.command()
+@_one_line_errors
 def run(
     input: Annotated[str, typer.Argument(help="A frame folder or dataset (any reader's layout), path or URL.")],
     out: Annotated[str, typer.Option("--out", help="Where results go: a path, file://, s3://bucket/prefix, ...")],
@@ -89,52 +140,129 @@ def run(
     set_: Annotated[Optional[list[str]], typer.Option(
         "--set", help="Override one setting: stage.field=value, or a frame limit: frame_budget_s=600, max_objects=60."
     )] = None,
-    workers: Annotated[int, typer.Option(help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
+    workers: Annotated[int, typer.Option(min=1, help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
 ) -> None:
     """Reconstruct every frame of INPUT in this process (no Prefect server needed).
 
     Each scene's result lands under OUT/scenes/<scene_id>/: scene.glb, objects/*.ply,
-    poses.json, preview.png and manifest.json (written last). A frame that runs past
-    frame_budget_s (default 300 s) or segments into more than max_objects (default 40) fails
-    with a failed manifest saying why; the others go on.
+    poses.json, preview.png and manifest.json (written last). A scene that fails for any reason
+    (a bad file, frame_budget_s (default 300 s) or max_objects (default 40) exceeded, an
+    internal error) gets a failed manifest there saying in which stage, object and seed, and
+    why; the others go on. OUT/runs/run-<time>.json lists every scene's outcome, and .log
+    beside it holds the run's log with any traceback. Exit code: 0 all scenes done, 1 some
+    failed, 2 an error stopped the run, 130 interrupted (Ctrl-C).
     """
     from rich.progress import Progress
 
     from scenecomplete.datasets import open_dataset
     from scenecomplete.pipeline.config import load_pipeline_config
+    from scenecomplete.pipeline.dataset import (
+        DatasetInterrupted,
+        SceneResult,
+        failure_line,
+        in_process,
+        run_scenes,
+        store_recorder,
+    )
+    from scenecomplete.pipeline.executor import failing_as
     from scenecomplete.pipeline.runner import reconstruct_frame
+    from scenecomplete.validation import check_scene_id
+
+    pipeline = load_pipeline_config(profile, seeds=seeds, overrides=_parse_overrides(set_ or []), config_file=config)
+    for wanted in scene or []:
+        check_scene_id(wanted, "--scene")
+    reader = open_dataset(input, layout)
+    store = _open_out(out)
+    scene_ids = scene or reader.scene_ids()
+
+    def reconstruct(scene_id: str):
+        with failing_as("read"):
+            frame = reader.read(scene_id).frame
+        return reconstruct_frame(frame, pipeline, store, workers=workers)
+
+    with _captured_log() as log_text, Progress(console=console, transient=True) as progress:
+        bar = progress.add_task("reconstructing", total=len(scene_ids))
+
+        def report(result: SceneResult) -> None:
+            if result.failure is not None:
+                _say(failure_line(result.scene_id, result.failure), "red")
+            else:
+                manifest = result.manifest
+                note = f" — {manifest.message}" if manifest.message else ""
+                _say(f"{result.scene_id}: {manifest.status.value}, {len(manifest.objects)} object(s) → "
+                     f"{store.uri(store.scene_prefix(result.scene_id))}{note}", out=stdout)
+            progress.advance(bar)
+
+        try:
+            done = run_scenes(in_process(scene_ids, reconstruct), store_recorder(store, pipeline),
+                              scene_ids=scene_ids, on_result=report)
+        except DatasetInterrupted as interrupted:
+            progress.stop()
+            _say(interrupted.message(), "bold red")
+            _write_log(store, interrupted.run, log_text)
+            raise typer.Exit(code=EXIT_INTERRUPTED) from None
+    log_uri = _write_log(store, done, log_text)
+    if done.failed:
+        unrecorded = [r.scene_id for r in done.failed if not r.record]
+        _say(f"{len(done.failed)} of {len(scene_ids)} scene(s) failed; each has a failed manifest at "
+             f"{store.uri('scenes')}/<scene>/manifest.json"
+             + (f" (except {', '.join(unrecorded)}, which kept an earlier good result)" if unrecorded else "")
+             + f"; this run's log: {log_uri}", "red")
+        raise typer.Exit(code=EXIT_FAILED_SCENES)
+
+
+def _open_out(out: str):
+    """The store at ``--out``; a local path that is a file is named as such, not as "File exists"."""
+    from pathlib import Path
+
     from scenecomplete.storage import ArtifactStore
 
+    local = out.removeprefix("file://")
+    if "://" not in local and Path(local).exists() and not Path(local).is_dir():
+        raise InputError(out, "--out is a file; it must be a folder or a storage URL")
     try:
-        pipeline = load_pipeline_config(profile, seeds=seeds, overrides=_parse_overrides(set_ or []), config_file=config)
-        reader = open_dataset(input, layout)
-        store = ArtifactStore(out)
-        scene_ids = scene or reader.scene_ids()
-        failed = 0
-        with Progress(console=console) as progress:
-            bar = progress.add_task("reconstructing", total=len(scene_ids))
-            for scene_id in scene_ids:
-                progress.update(bar, description=f"scene {scene_id}")
-                try:
-                    manifest = reconstruct_frame(reader.read(scene_id).frame, pipeline, store, workers=workers)
-                except SceneCompleteError as error:
-                    failed += 1
-                    # A budget's message already names the scene; one unwrapped line stays greppable.
-                    reason = error.problem if isinstance(error, BudgetExceeded) else error
-                    console.print(f"[red]scene {scene_id} failed:[/] {reason}", soft_wrap=True)
-                else:
-                    note = f" — {manifest.message}" if manifest.message else ""
-                    stdout.print(f"{scene_id}: {manifest.status.value}, {len(manifest.objects)} object(s) → "
-                              f"{store.uri(store.scene_prefix(scene_id))}{note}")
-                progress.advance(bar)
-        if failed:
-            console.print(f"[red]{failed} of {len(scene_ids)} scene(s) failed[/]")
-            raise typer.Exit(code=1)
-    except SceneCompleteError as error:
-        _fail(error)
+        return ArtifactStore(out)
+    except ValueError as error:  # fsspec's "Protocol not known: ..."
+        raise InputError(out, f"cannot open --out: {error}") from error
+
+
+class _captured_log:
+    """The library's log of one run, at debug level (tracebacks included), kept for OUT/runs/.
+
+    The console shows one line per scene instead, so the library's records stop here rather
+    than reaching Python's last-resort handler, which would print them a second time.
+    """
+
+    def __enter__(self) -> io.StringIO:
+        self.text = io.StringIO()
+        self.handler = logging.StreamHandler(self.text)
+        self.handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        self.logger = logging.getLogger("scenecomplete")
+        self.saved = (self.logger.level, self.logger.propagate)
+        self.logger.addHandler(self.handler)
+        self.logger.setLevel(logging.DEBUG)
+        self.logger.propagate = False
+        return self.text
+
+    def __exit__(self, *exc: object) -> None:
+        self.logger.removeHandler(self.handler)
+        self.logger.setLevel(self.saved[0])
+        self.logger.propagate = self.saved[1]
+
+
+def _write_log(store, run, log_text: io.StringIO) -> str:
+    """OUT/runs/run-<time>.json and .log; a store that cannot take them costs the log, not the run's exit code."""
+    from scenecomplete.pipeline.dataset import write_run_log
+
+    try:
+        return write_run_log(store, run, "run", log=log_text.getvalue())
+    except Exception as error:  # noqa: BLE001 - the scenes' own records are already written
+        _say(f"warning: could not write the run log under {store.url}: {_error_text(error)}", "yellow")
+        return "(not written)"
 
 
 @app.command()
+@_one_line_errors
 def benchmark(
     out: Annotated[str, typer.Option("--out", help="Folder for the report, JSON and plots.")] = "benchmark-results",
     dataset: Annotated[Optional[str], typer.Option(help="A BOP or GraspNet-1B root, or upstream-layout real frames; default: the 20 generated scenes.")] = None,
@@ -142,7 +270,7 @@ def benchmark(
     profile: Annotated[str, typer.Option(help="Profile of the pipeline method.")] = "classical",
     seeds: Annotated[int, typer.Option(help="Hypotheses per object for the pipeline method.")] = 4,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
-    workers: Annotated[int, typer.Option(help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
+    workers: Annotated[int, typer.Option(min=1, help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
     split: Annotated[str, typer.Option(help="Generated set without --dataset: test (20 scenes) or dev (40, for tuning).")] = "test",
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one pipeline setting: stage.field=value.")] = None,
     appearance: Annotated[str, typer.Option(help="Generated set's objects: flat (one colour each) or printed (labels, text, caps).")] = "flat",
@@ -179,35 +307,35 @@ def benchmark(
         raise typer.BadParameter(f"--camera must be one of {', '.join(CAMERAS)}, got {camera!r}")
     if dataset is not None and (appearance, camera) != ("flat", "oblique"):
         raise typer.BadParameter("--appearance and --camera choose a generated set; they do not apply to --dataset")
-    try:
-        if dataset is not None and _is_real(dataset):
-            if method and set(method) != {"pipeline"}:
-                raise typer.BadParameter(
-                    f"{dataset} has no ground-truth meshes: only --method pipeline can be scored there, got {', '.join(method)}"
-                )
-            _benchmark_real(Path(out), dataset, profile, seeds, limit, workers, _parse_overrides(set_ or []))
-            return
-    except SceneCompleteError as error:
-        _fail(error)
+    if dataset is not None and _is_real(dataset):
+        if method and set(method) != {"pipeline"}:
+            raise typer.BadParameter(
+                f"{dataset} has no ground-truth meshes: only --method pipeline can be scored there, got {', '.join(method)}"
+            )
+        _benchmark_real(Path(out), dataset, profile, seeds, limit, workers, _parse_overrides(set_ or []))
+        return
     methods = method or ["partial", "partial_hull", "hull_extrude", "oracle", "pipeline"]
-    try:
-        with Progress(console=console) as progress:
-            bar = progress.add_task("benchmark", total=limit)
+    with Progress(console=console, transient=True) as progress:
+        bar = progress.add_task("benchmark", total=limit)
 
-            def advance(scene_id: str) -> None:
-                progress.update(bar, description=f"scene {scene_id}", advance=1)
+        def advance(scene_id: str) -> None:
+            progress.update(bar, description=f"scene {scene_id}", advance=1)
 
-            summary = run_benchmark(Path(out), dataset_url=dataset, methods=methods, profile=profile, seeds=seeds,
-                                    limit=limit, progress=advance, workers=workers, split=split,
-                                    overrides=_parse_overrides(set_ or []), appearance=appearance, camera=camera)
-    except SceneCompleteError as error:
-        _fail(error)
+        summary = run_benchmark(Path(out), dataset_url=dataset, methods=methods, profile=profile, seeds=seeds,
+                                limit=limit, progress=advance, workers=workers, split=split,
+                                overrides=_parse_overrides(set_ or []), appearance=appearance, camera=camera)
+    for scene_id, reason in summary["failed"].items():
+        _say(f"scene {scene_id} failed: {reason}", "red")
     out_table = Table(title=f"{summary['scenes']} scene(s) — {out}/report.md")
     for column in ("method", "MIoU", "CD x1e4", "MMD-EMD x1e2", "GC %"):
         out_table.add_column(column)
     for name, row in summary["methods"].items():
         out_table.add_row(name, f"{row['miou']:.3f}", f"{row['cd'] * 1e4:.2f}", f"{row['mmd_emd'] * 1e2:.2f}", f"{row['gc']:.1f}")
     stdout.print(out_table)
+    if summary["failed"]:
+        _say(f"{len(summary['failed'])} scene(s) failed and are left out of the means; their records: "
+             f"{out}/scenes/<scene>.json", "red")
+        raise typer.Exit(code=EXIT_FAILED_SCENES)
 
 
 def _is_real(dataset: str) -> bool:
@@ -245,6 +373,7 @@ def _benchmark_real(out, dataset: str, profile: str, seeds: int, limit: Optional
 
 
 @app.command()
+@_one_line_errors
 def demo(
     out: Annotated[str, typer.Option("--out", help="Folder for the demo's input and results.")] = "demo-output",
     seed: Annotated[int, typer.Option(help="Seed of the generated tabletop scene.")] = 3,
@@ -261,16 +390,15 @@ def demo(
     from scenecomplete.benchmark.run import ensure_default_set, run_benchmark
 
     root = Path(out)
-    try:
-        with console.status(f"generating scene {seed} (YCB meshes, RealSense-like noise)"):
-            dataset = ensure_default_set(root / "input", seeds=[seed])
-        with console.status("reconstructing and scoring"):
-            summary = run_benchmark(
-                root, dataset_url=str(dataset), methods=["partial", "hull_extrude", "pipeline"], seeds=seeds, limit=1,
-                workers=DEFAULT_WORKERS,
-            )
-    except SceneCompleteError as error:
-        _fail(error)
+    with console.status(f"generating scene {seed} (YCB meshes, RealSense-like noise)"):
+        dataset = ensure_default_set(root / "input", seeds=[seed])
+    with console.status("reconstructing and scoring"):
+        summary = run_benchmark(
+            root, dataset_url=str(dataset), methods=["partial", "hull_extrude", "pipeline"], seeds=seeds, limit=1,
+            workers=DEFAULT_WORKERS,
+        )
+    for scene_id, reason in summary["failed"].items():
+        _fail(InputError(f"demo scene {scene_id}", reason))
     table = Table(title="demo scene")
     for column in ("method", "MIoU ↑", "CD x1e4 ↓", "GC % ↓", "objects"):
         table.add_column(column)

@@ -57,3 +57,145 @@ def test_the_dev_split_is_its_own_set_of_other_seeds(tmp_path, monkeypatch):
     monkeypatch.setenv("SCENECOMPLETE_CACHE", str(tmp_path))
     assert default_set_root("dev") != default_set_root("test")
     assert not set(DEV_SEEDS) & set(DEFAULT_SEEDS) and len(DEV_SEEDS) == 40
+
+
+# ---------------------------------------------------------------------------- a dataset run's failures
+
+import json  # noqa: E402 - the tests below only
+import re  # noqa: E402
+
+import pytest  # noqa: E402
+
+from scenecomplete.model import SceneStatus  # noqa: E402
+from scenecomplete.storage import ArtifactStore  # noqa: E402
+from tests.support.plugins import SIMPLE_YAML, install_test_plugins, raising_yaml  # noqa: E402
+
+
+@pytest.fixture
+def plugins(tmp_path, monkeypatch):
+    """The simple test backends, installed as plugins the command line can name."""
+    monkeypatch.syspath_prepend(str(install_test_plugins(tmp_path / "plugins")))
+
+
+def _frames(root, *names):
+    """One small frame of boxes per folder name, in the upstream layout; each frame its own
+    (identical frames would share every cached step, and a backend would run for the first only)."""
+    for number, name in enumerate(names):
+        boxes = ((-0.1 + 0.01 * number, 0.0), (0.1, 0.02))
+        write_upstream_scene(root, box_frame("frame", boxes=boxes)).rename(root / name)
+    return root
+
+
+def _run(tmp_path, dataset, yaml_text=SIMPLE_YAML, *extra, out=None):
+    config = tmp_path / "pipeline.yaml"
+    config.write_text(yaml_text)
+    out = out or tmp_path / "out"
+    args = ["run", str(dataset), "--out", str(out), "--config", str(config), "--seeds", "2", *extra]
+    return runner.invoke(app, args), ArtifactStore(str(out))
+
+
+def _lines(result, text):
+    return [line for line in result.output.splitlines() if text in line]
+
+
+def test_a_zero_byte_depth_that_sorts_first_fails_alone_with_a_record(tmp_path, plugins):
+    dataset = _frames(tmp_path / "frames", "a_empty", "b", "c")
+    (dataset / "a_empty" / "depth.png").write_bytes(b"")
+    result, store = _run(tmp_path, dataset)
+    assert result.exit_code == 1, result.output
+    assert "Traceback" not in result.output
+    [line] = _lines(result, "scene a_empty failed")
+    assert line.startswith("scene a_empty failed in read: ") and "depth.png" in line
+    failed = store.read_manifest("a_empty")
+    assert failed.status is SceneStatus.FAILED and "depth.png" in failed.message
+    assert failed.failure.stage == "read" and failed.failure.expected
+    assert [store.read_manifest(s).status for s in ("b", "c")] == [SceneStatus.COMPLETE] * 2
+    [summary] = _lines(result, "of 3 scene(s) failed")
+    assert summary.startswith("1 of 3 scene(s) failed; each has a failed manifest at ")
+    log_url = summary.rsplit("this run's log: ", 1)[1]
+    log = json.loads(ArtifactStore(str(tmp_path / "out")).get_bytes(log_url.split(str(tmp_path / "out") + "/", 1)[1]))
+    assert [(s["scene_id"], s["status"]) for s in log["scenes"]] == [("a_empty", "failed"), ("b", "complete"), ("c", "complete")]
+    assert log["scenes"][0]["failure"]["stage"] == "read"
+
+
+def test_colliding_and_non_ascii_folder_names_each_run_as_their_own_scene(tmp_path, plugins):
+    dataset = _frames(tmp_path / "frames", "b c", "b_c", "日本語")
+    result, store = _run(tmp_path, dataset)
+    assert result.exit_code == 0, result.output
+    ids = sorted(store.committed_scenes())
+    assert len(ids) == 3 and ids[0] == "b_c"
+    assert re.fullmatch(r"b_c-[0-9a-f]{8}", ids[1]) and re.fullmatch(r"scene-[0-9a-f]{8}", ids[2])
+    sources = {s: store.read_manifest(s).frame.source for s in ids}
+    assert sources[ids[1]].endswith("b c") and sources[ids[2]].endswith("日本語")
+
+
+def test_an_internal_error_is_one_line_and_its_traceback_goes_to_the_record(tmp_path, plugins):
+    dataset = _frames(tmp_path / "frames", "a", "b")
+    result, store = _run(tmp_path, dataset, raising_yaml("zero_division", ["a"], seed=1), "--workers", "2")
+    assert result.exit_code == 1, result.output
+    assert "Traceback" not in result.output
+    [line] = _lines(result, "scene a failed")
+    assert re.fullmatch(
+        r"scene a failed in generate \(object \d+, seed 1\): ZeroDivisionError: division by zero "
+        r"\(an internal error; its traceback is in the scene's record\)",
+        line,
+    ), line
+    failure = store.read_manifest("a").failure
+    assert (failure.stage, failure.seed, failure.error, failure.expected) == ("generate", 1, "ZeroDivisionError", False)
+    assert "ZeroDivisionError" in failure.traceback and "def generate" not in failure.traceback
+    assert "in generate" in failure.traceback  # the frame of the test backend that raised
+    assert store.read_manifest("b").status is SceneStatus.COMPLETE
+    [log] = [k for k in store.list("runs") if k.endswith(".log")]
+    assert "ZeroDivisionError" in store.get_bytes(log).decode()
+
+
+def test_ctrl_c_inside_a_scene_stops_at_once_and_says_what_was_kept(tmp_path, plugins):
+    dataset = _frames(tmp_path / "frames", "a", "b", "c")
+    result, store = _run(tmp_path, dataset, raising_yaml("keyboard_interrupt", ["b"]), "--workers", "2")
+    assert result.exit_code == 130, result.output
+    assert "Traceback" not in result.output
+    [line] = _lines(result, "interrupted")
+    assert line == (
+        "interrupted: kept 1 committed scene(s) (a); b was not committed; 1 not started; "
+        "a rerun resumes from the stored steps"
+    )
+    assert store.read_manifest("a").status is SceneStatus.COMPLETE
+    assert store.read_manifest("b") is None and store.read_manifest("c") is None
+
+
+def test_messages_print_brackets_literally(tmp_path, plugins):
+    dataset = _frames(tmp_path / "frames", "a", "b")
+    (dataset / "a" / "cam_K.txt").write_text("[/red] [[fx, s, cx]\n")
+    result, store = _run(tmp_path, dataset, SIMPLE_YAML, out=tmp_path / "out[red]x[/]")
+    assert result.exit_code == 1, result.output
+    [line] = _lines(result, "scene a failed")
+    assert "cam_K.txt" in line and "Traceback" not in result.output
+    assert f"{tmp_path}/out[red]x[/]/scenes/<scene>/manifest.json" in result.output
+    missing = runner.invoke(app, ["inspect", str(tmp_path / "[bold]nope[/bold]")])
+    assert missing.exit_code == 2
+    assert missing.output.strip() == f"error: {tmp_path}/[bold]nope[/bold]: path does not exist"
+
+
+@pytest.mark.parametrize(
+    ("out", "expected"),
+    [
+        ("a_file", r"error: .*/a_file: --out is a file; it must be a folder or a storage URL"),
+        ("nosuchscheme://bucket/x", r"error: nosuchscheme://bucket/x: cannot open --out: Protocol not known: nosuchscheme"),
+    ],
+)
+def test_an_unusable_out_is_one_line_not_a_traceback(tmp_path, plugins, out, expected):
+    dataset = _frames(tmp_path / "frames", "a")
+    (tmp_path / "a_file").write_text("not a folder")
+    target = tmp_path / out if out == "a_file" else out
+    result = runner.invoke(app, ["run", str(dataset), "--out", str(target)])
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    [line] = [line for line in result.output.splitlines() if line.strip()]
+    assert re.fullmatch(expected, line), line
+
+
+def test_workers_must_be_positive(tmp_path):
+    dataset = _frames(tmp_path / "frames", "a")
+    for workers in ("0", "-3"):
+        result = runner.invoke(app, ["run", str(dataset), "--out", str(tmp_path / "out"), "--workers", workers])
+        assert result.exit_code == 2 and "--workers" in result.output
