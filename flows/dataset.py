@@ -3,8 +3,10 @@
 Scenes are the unit of parallelism: each is one task (its stages cached in the artifact store),
 submitted through the flow's task runner — threads on one machine, Dask for a cluster (see
 ``flows.runners``) — with at most ``max_in_flight`` live at a time, so ten thousand scenes never
-mean ten thousand futures. A scene already committed with the same backends is skipped; a
-failing scene is recorded with its reason and the rest go on. The flow fails, after finishing
+mean ten thousand futures. A scene already committed with the same backends is skipped. The
+scenes go through the library's dataset loop (``scenecomplete.pipeline.dataset``), the same
+one ``scenecomplete run`` uses: a failing scene, whatever it raised, gets a failed manifest
+with its stage, object, seed and reason, and the rest go on. The flow fails, after finishing
 everything else, if any scene did.
 
 Every run leaves a table artifact (scene, status, objects, time, the stages it computed, a link
@@ -30,10 +32,10 @@ from pydantic import BaseModel, Field
 from flows.params import PipelineChoice, resolve_config
 from flows.storage import open_store
 from scenecomplete.datasets import open_dataset
-from scenecomplete.errors import BudgetExceeded
-from scenecomplete.model import SceneManifest, SceneStatus
+from scenecomplete.model import SceneFailure, SceneManifest, SceneStatus
 from scenecomplete.pipeline.config import PipelineConfig
-from scenecomplete.pipeline.export import commit_failure, stage_provenance
+from scenecomplete.pipeline.dataset import failure_line, failure_reason, run_scenes, store_recorder
+from scenecomplete.pipeline.export import stage_provenance
 from scenecomplete.stages.registry import STAGES
 from scenecomplete.storage import ArtifactStore
 from tasks.retry import retry_options
@@ -68,6 +70,8 @@ class SceneOutcome(BaseModel):
         default_factory=list, description="Stages whose backend, version or params differ from the committed result."
     )
     preview: str = Field(default="", description="URL of the preview image.")
+    failure: SceneFailure | None = Field(default=None, description="A failed scene's stage, object, seed and error.")
+    record: str = Field(default="", description="URL of a failed scene's manifest ('' when a good result was kept).")
 
 
 class DatasetSummary(BaseModel):
@@ -174,17 +178,25 @@ def run_dataset(
 
     scene_task = reconstruct_scene_task.with_options(**retry_options())
     submit = lambda s: scene_task.submit(dataset_url, layout, s, config, store)
-    for scene_id, future, seconds in bounded(pending, max_in_flight, submit):
-        try:
-            manifest: SceneManifest = future.result()
-        except Exception as error:  # noqa: BLE001 - one scene's failure is recorded, not raised
-            # A budget's message is written to be read as it is; others are named by their type.
-            reason = str(error) if isinstance(error, BudgetExceeded) else f"{type(error).__name__}: {error}"
-            logger.error("scene %s failed: %s", scene_id, reason)
-            record_failure(store, scene_id, config, reason)
-            outcomes[scene_id] = SceneOutcome(scene_id=scene_id, status="failed", seconds=seconds, message=reason)
+    seconds: dict[str, float] = {}
+
+    def finished() -> Iterator[tuple[str, Callable[[], SceneManifest]]]:
+        for scene_id, future, took in bounded(pending, max_in_flight, submit):
+            seconds[scene_id] = took
+            yield scene_id, future.result
+
+    # The library's loop and failure rule, as `scenecomplete run` uses them; the scenes finish here
+    # in whatever order the task runner completes them.
+    for result in run_scenes(finished(), store_recorder(store, config), scene_ids=pending).results:
+        scene_id = result.scene_id
+        if result.failure is not None:
+            logger.error("%s", failure_line(scene_id, result.failure))
+            outcomes[scene_id] = SceneOutcome(
+                scene_id=scene_id, status="failed", seconds=seconds[scene_id], message=failure_reason(result.failure),
+                failure=result.failure, record=result.record,
+            )
         else:
-            outcomes[scene_id] = _outcome(store, manifest, manifest.status.value, computed=True, seconds=seconds)
+            outcomes[scene_id] = _outcome(store, result.manifest, result.status, computed=True, seconds=seconds[scene_id])
         outcomes[scene_id] = outcomes[scene_id].model_copy(update={"changed": changed.get(scene_id, [])})
 
     ordered = [outcomes[s] for s in wanted]
@@ -218,11 +230,6 @@ def changed_stages(manifest: SceneManifest, config: PipelineConfig) -> list[str]
     """Stages whose backend, version or parameters differ between a committed manifest and ``config``."""
     wanted = stage_provenance(config)
     return [stage for stage in STAGES if manifest.stages.get(stage) != wanted[stage]]
-
-
-def record_failure(store: ArtifactStore, scene_id: str, config: PipelineConfig, reason: str) -> None:
-    """Write a failed manifest, unless a good result exists (a failed retry never hides it)."""
-    commit_failure(store, scene_id, config, reason)
 
 
 def stage_counts(manifest: SceneManifest, computed: bool = True) -> dict[str, StageCount]:

@@ -29,7 +29,6 @@ from __future__ import annotations
 import json
 import resource
 import time
-import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +43,9 @@ from scenecomplete.evaluation.matching import mask_iou_matrix, match_by_masks
 from scenecomplete.evaluation.volume import MeshOccupancy
 from scenecomplete.geometry.camera import backproject
 from scenecomplete.geometry.plane import plane_basis, signed_distance
-from scenecomplete.model import CameraIntrinsics, SceneSample
+from scenecomplete.model import CameraIntrinsics, SceneFailure, SceneSample
+from scenecomplete.pipeline.dataset import failure_reason, in_process, run_scenes, store_recorder
+from scenecomplete.pipeline.executor import failing_as
 
 SURFACE_TOL = 0.005
 """Metres: an observed point within this distance of a reconstructed surface is covered."""
@@ -527,13 +528,32 @@ def run_real_benchmark(
     scene_ids = reader.scene_ids()[: limit or None]
     records: list[dict[str, Any]] = []
     tiles: list[np.ndarray] = []
-    for scene_id in scene_ids:
+
+    def keep(outcome: FrameOutcome) -> str:
+        scene_id = outcome.record["scene_id"]
+        path = out_dir / "scenes" / f"{scene_id}.json"
+        path.write_text(json.dumps(outcome.record, indent=1))
+        tile = report.write_contact(out_dir / "contact" / f"{scene_id}.png", outcome)
+        records.append(outcome.record)
+        tiles.append(tile)
+        return str(path)
+
+    def evaluate(scene_id: str) -> FrameOutcome:
         if progress:
             progress(scene_id)
-        outcome = _evaluate_or_fail(reader, scene_id, pipeline)
-        records.append(outcome.record)
-        (out_dir / "scenes" / f"{scene_id}.json").write_text(json.dumps(outcome.record, indent=1))
-        tiles.append(report.write_contact(out_dir / "contact" / f"{scene_id}.png", outcome))
+        with failing_as("read"):
+            sample = reader.read(scene_id)
+        outcome = evaluate_frame(sample, pipeline)
+        keep(outcome)
+        return outcome
+
+    in_store = store_recorder(pipeline.store, pipeline.config)
+
+    def record(scene_id: str, failure: SceneFailure) -> str:
+        in_store(scene_id, failure)
+        return keep(_failed_outcome(reader, scene_id, failure))
+
+    run_scenes(in_process(scene_ids, evaluate), record, scene_ids=scene_ids)
     summary = aggregate_real(records)
     summary.update(
         dataset=str(dataset_url), profile=profile, seeds=seeds, workers=workers,
@@ -545,24 +565,25 @@ def run_real_benchmark(
     return summary
 
 
-def _evaluate_or_fail(reader: Any, scene_id: str, pipeline: Any) -> FrameOutcome:
-    """A frame's outcome; any error becomes a failed record, so one bad frame costs only itself."""
+def _failed_outcome(reader: Any, scene_id: str, failure: SceneFailure) -> FrameOutcome:
+    """A failed frame's record (its error, and its source and count where they can be read) and a blank tile."""
     rgb = np.zeros((48, 64, 3), np.uint8)
     record: dict[str, Any] = {"scene_id": scene_id, "source": source_from_name(scene_id), "failed": True}
-    try:
+    try:  # what the frame's folder still tells, for the per-source table; the failure stands either way
         sample = reader.read(scene_id)
         rgb = np.asarray(sample.frame.rgb)
         truth = read_frame_truth(sample.frame.source, scene_id, sample.frame.shape)
         record.update(source=truth.source, counted=truth.counted)
-        return evaluate_frame(sample, pipeline)
-    except Exception as error:  # noqa: BLE001 - recorded with its traceback; the run goes on
-        record.update(
-            error=f"{type(error).__name__}: {error}",
-            traceback=traceback.format_exc(limit=6),
-            count_ok=False if record.get("counted") is not None else None,
-            table_found=False,
-        )
-        return FrameOutcome(record=_jsonable(record), rgb=rgb)
+    except Exception:  # noqa: BLE001 - the frame that failed may well fail to read again
+        pass
+    record.update(
+        error=failure_reason(failure),
+        failure=failure.model_dump(mode="json"),
+        traceback=failure.traceback,
+        count_ok=False if record.get("counted") is not None else None,
+        table_found=False,
+    )
+    return FrameOutcome(record=_jsonable(record), rgb=rgb)
 
 
 # ---------------------------------------------------------------------------- aggregation

@@ -30,7 +30,9 @@ from scenecomplete.errors import ConfigError
 from scenecomplete.evaluation import MetricsConfig, scene_metrics
 from scenecomplete.evaluation.matching import match_by_masks
 from scenecomplete.evaluation.volume import object_iou
-from scenecomplete.model import SceneSample
+from scenecomplete.model import SceneFailure, SceneSample
+from scenecomplete.pipeline.dataset import Recorder, failure_reason, in_process, run_scenes
+from scenecomplete.pipeline.executor import failing_as
 
 DEFAULT_SET_VERSION = "v2"
 
@@ -198,6 +200,10 @@ def run_benchmark(
 ) -> dict[str, Any]:
     """Score ``methods`` on every frame; write results under ``out_dir``; return the aggregate.
 
+    A frame that fails, for any reason, is recorded (``scenes/<id>.json`` with ``failed`` and
+    its failure; see :func:`failure_recorder`) and left out of the means; the summary's
+    ``failed`` maps each such frame to its reason, and the other frames go on.
+
     Without ``dataset_url`` the generated set of ``split``, ``appearance`` and ``camera`` is
     used (:func:`ensure_default_set`); with one, those two must keep their defaults, since they
     describe a set this run would generate. ``overrides`` are the pipeline method's
@@ -217,20 +223,26 @@ def run_benchmark(
     scene_ids = reader.scene_ids()[: limit or None]
     metrics = metrics or MetricsConfig()
     per_scene: list[dict[str, Any]] = []
-    for position, scene_id in enumerate(scene_ids):
+
+    def score(scene_id: str) -> dict[str, Any]:
         if progress:
             progress(scene_id)
-        sample = reader.read(scene_id)
+        with failing_as("read"):
+            sample = reader.read(scene_id)
         record = score_scene(sample, dataset_url, methods, pipeline, metrics)
         reconstructions = record.pop("_reconstructions")
         per_scene.append(record)
         (out_dir / "scenes" / f"{scene_id}.json").write_text(json.dumps(record, indent=1))
-        if position < previews:
+        if len(per_scene) <= previews:
             report.write_preview(out_dir / "previews" / f"{scene_id}.png", sample, reconstructions)
+        return record
+
+    done = run_scenes(in_process(scene_ids, score), failure_recorder(out_dir, pipeline), scene_ids=scene_ids)
     summary = aggregate(per_scene, methods)
     summary.update(
         dataset=dataset_url,
         scenes=len(per_scene),
+        failed={r.scene_id: failure_reason(r.failure) for r in done.failed},
         profile=profile if pipeline else None,
         seeds=seeds if pipeline else None,
         workers=workers if pipeline else None,
@@ -241,6 +253,25 @@ def run_benchmark(
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     report.write_report(out_dir, summary, per_scene)
     return summary
+
+
+def failure_recorder(out_dir: Path, pipeline: PipelineMethod | None) -> Recorder:
+    """A failed scene's record: ``scenes/<id>.json`` with ``failed`` and its failure, and, where
+    the pipeline is benchmarked, its failed manifest in the pipeline's store (as ``run`` writes)."""
+    from scenecomplete.pipeline.dataset import store_recorder
+
+    in_store = store_recorder(pipeline.store, pipeline.config) if pipeline is not None else None
+
+    def record(scene_id: str, failure: SceneFailure) -> str:
+        if in_store is not None:
+            in_store(scene_id, failure)
+        path = Path(out_dir) / "scenes" / f"{scene_id}.json"
+        document = {"scene_id": scene_id, "failed": True, "error": failure_reason(failure),
+                    "failure": failure.model_dump(mode="json")}
+        path.write_text(json.dumps(document, indent=1))
+        return str(path)
+
+    return record
 
 
 def best_of_hypotheses(

@@ -57,3 +57,22 @@ def test_best_of_hypotheses_picks_each_objects_closest_hypothesis_by_ground_trut
     assert best.meshes[1] is stray
     assert base_method("pipeline_best_of_k") == "pipeline" and base_method("pipeline_seed0") == "pipeline"
     assert "best of K" in _label("pipeline_best_of_k") and _label("pipeline_seed0").endswith("(seed 0 only)")
+
+
+def test_a_failing_scene_is_recorded_and_the_benchmark_goes_on(tiny_set, tmp_path):
+    import shutil
+
+    # Two copies of the tiny scene; the one that sorts first has a 0-byte depth image.
+    dataset = tmp_path / "set"
+    shutil.copytree(tiny_set, dataset)
+    shutil.copytree(dataset / "test" / "000000", dataset / "test" / "000001")
+    (dataset / "test" / "000000" / "depth" / "000000.png").write_bytes(b"")
+    metrics = MetricsConfig(n_volume_samples=20_000, n_object_volume_samples=5_000, n_surface_points=128,
+                            n_object_surface_points=64)
+    out = tmp_path / "out"
+    summary = run_benchmark(out, dataset_url=str(dataset), methods=["partial"], metrics=metrics, previews=0)
+    assert summary["scenes"] == 1 and list(summary["failed"]) == ["test-000000-000000"]
+    assert "depth" in summary["failed"]["test-000000-000000"]
+    failed = json.loads((out / "scenes" / "test-000000-000000.json").read_text())
+    assert failed["failed"] and failed["failure"]["stage"] == "read"
+    assert "partial" in json.loads((out / "scenes" / "test-000001-000000.json").read_text())["methods"]

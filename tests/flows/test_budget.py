@@ -35,5 +35,5 @@ def test_dataset_flow_records_a_crowded_scene_and_goes_on(box_dataset, tmp_path)
     summary = state.result(raise_on_failure=False)
     by_scene = {o.scene_id: o for o in summary.outcomes}
     assert {s: o.status for s, o in by_scene.items()} == {"scene0": "complete", "scene1": "complete", "scene2": "failed"}
-    assert by_scene["scene2"].message.startswith("scene scene2: segmentation found 3 objects, more than max_objects=2")
+    assert by_scene["scene2"].message.startswith("segmentation found 3 objects, more than max_objects=2")
     assert ArtifactStore(out).read_manifest("scene2").message == by_scene["scene2"].message

@@ -64,3 +64,20 @@ def test_dataset_flow_reconstructs_skips_and_records_failures(box_dataset, tmp_p
     assert (summary.skipped, summary.completed, summary.failed) == (2, 1, 0)
     assert {s: store.ref(f"scenes/{s}/manifest.json") for s in before} == before
     assert store.read_manifest("scene1").status is SceneStatus.COMPLETE
+
+
+def test_dataset_flow_records_an_internal_error_as_the_cli_does(box_dataset, tmp_path):
+    from tests.support.plugins import RaisingGenerateConfig
+
+    out = f"file://{tmp_path}/out"
+    generate = lambda: RaisingGenerateConfig(raises="zero_division", scenes=["scene2"], seed=1)
+    state = reconstruct_dataset(str(box_dataset), out, config=_config(generate=generate), max_in_flight=2, return_state=True)
+    assert state.is_failed()
+    summary = state.result(raise_on_failure=False)
+    assert (summary.completed, summary.failed) == (2, 1)
+    [outcome] = [o for o in summary.outcomes if o.status == "failed"]
+    # The same record as `scenecomplete run` writes: the step, across the task boundary, and the traceback.
+    failure = ArtifactStore(out).read_manifest("scene2").failure
+    assert (failure.stage, failure.seed, failure.error, failure.expected) == ("generate", 1, "ZeroDivisionError", False)
+    assert outcome.failure == failure and outcome.record.endswith("/scenes/scene2/manifest.json")
+    assert outcome.message.startswith("ZeroDivisionError: division by zero")
