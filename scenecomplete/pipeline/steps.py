@@ -132,8 +132,14 @@ def result_key(config: BackendConfig, *args: Any) -> str:
 
 
 def is_stored(store: ArtifactStore, config: BackendConfig, *args: Any) -> bool:
-    """True when the store already holds this step call's result (running it would only read it)."""
-    return store.exists(result_key(config, *args))
+    """True when the store holds this step call's result and it checks out (running the step
+    would only read it); a damaged one is recomputed, so it counts as not stored."""
+    result_types = {
+        "enumerate": EnumerateResult, "segment": SegmentResult, "inpaint": InpaintResult, "generate": GenerateResult,
+        "scale": ScaleResult, "register": RegisterResult, "select": SelectResult,
+    }
+    stored, _ = read_result(store, result_key(config, *args), result_types[config.stage])
+    return stored is not None
 
 
 def result_checksum(result: StepResult) -> str:

@@ -127,3 +127,15 @@ def test_a_storage_outage_while_checking_is_raised_not_recomputed(monkeypatch):
     monkeypatch.setattr(ArtifactStore, "get_bytes", outage)
     with pytest.raises(StorageError, match="connection refused"):  # a retry, not a recompute, is the cure
         reconstruct_frame(box_frame(), _config(), store)
+
+
+def test_a_damaged_result_does_not_count_as_stored():
+    # The GPU executor skips the GPU slot for stored results; a damaged one is computed on the GPU.
+    from scenecomplete.pipeline import steps
+
+    store = ArtifactStore(f"memory://cache-{uuid.uuid4().hex}")
+    manifest = reconstruct_frame(box_frame(), _config(), store)
+    config = _config().stage("enumerate")
+    assert steps.is_stored(store, config, manifest.frame)
+    store.put_bytes(steps.result_key(config, manifest.frame), b"")
+    assert not steps.is_stored(store, config, manifest.frame)
