@@ -155,7 +155,6 @@ def run(
     from rich.progress import Progress
 
     from scenecomplete.datasets import open_dataset
-    from scenecomplete.pipeline.config import load_pipeline_config
     from scenecomplete.pipeline.dataset import (
         DatasetInterrupted,
         SceneResult,
@@ -168,12 +167,19 @@ def run(
     from scenecomplete.pipeline.runner import reconstruct_frame
     from scenecomplete.validation import check_scene_id
 
-    pipeline = load_pipeline_config(profile, seeds=seeds, overrides=_parse_overrides(set_ or []), config_file=config)
+    pipeline = _pipeline_config(profile, seeds, set_, config)
     for wanted in scene or []:
         check_scene_id(wanted, "--scene")
     reader = open_dataset(input, layout)
     store = _open_out(out)
-    scene_ids = scene or reader.scene_ids()
+    scene_ids = reader.scene_ids()
+    if scene:
+        # A mistyped id is the command's error, not a failed scene (which would get a manifest).
+        unknown = [s for s in scene if s not in set(scene_ids)]
+        if unknown:
+            raise InputError(input, f"no scene {', '.join(map(repr, unknown))} in this {reader.name} dataset "
+                                    f"({len(scene_ids)} scene(s); `scenecomplete inspect` lists them)")
+        scene_ids = list(scene)
 
     def reconstruct(scene_id: str):
         with failing_as("read"):
@@ -209,6 +215,20 @@ def run(
              + (f" (except {', '.join(unrecorded)}, which kept an earlier good result)" if unrecorded else "")
              + f"; this run's log: {log_uri}", "red")
         raise typer.Exit(code=EXIT_FAILED_SCENES)
+
+
+def _pipeline_config(profile: str, seeds: int, settings: Optional[list[str]], config_file: Optional[str]):
+    """The pipeline of the command's options; a value of the wrong type is a configuration error."""
+    from scenecomplete.errors import ConfigError
+    from scenecomplete.pipeline.config import load_pipeline_config
+
+    try:
+        return load_pipeline_config(profile, seeds=seeds, overrides=_parse_overrides(settings or []), config_file=config_file)
+    except SceneCompleteError:
+        raise
+    except (ValueError, TypeError) as error:  # "seeds: many" in a YAML file reaches int() as it is
+        where = f" in {config_file}" if config_file else ""
+        raise ConfigError(f"invalid pipeline configuration{where}: {error}") from error
 
 
 def _open_out(out: str):

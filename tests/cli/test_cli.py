@@ -199,3 +199,14 @@ def test_workers_must_be_positive(tmp_path):
     for workers in ("0", "-3"):
         result = runner.invoke(app, ["run", str(dataset), "--out", str(tmp_path / "out"), "--workers", workers])
         assert result.exit_code == 2 and "--workers" in result.output
+
+
+def test_a_config_value_of_the_wrong_type_and_an_unknown_scene_are_one_line(tmp_path, plugins):
+    dataset = _frames(tmp_path / "frames", "a")
+    result, _ = _run(tmp_path, dataset, SIMPLE_YAML + "seeds: many\n")
+    assert result.exit_code == 2
+    assert result.output.strip().startswith("error: invalid pipeline configuration in ") and "'many'" in result.output
+    result, store = _run(tmp_path, dataset, SIMPLE_YAML, "--scene", "nope")
+    assert result.exit_code == 2
+    assert result.output.strip() == f"error: {dataset}: no scene 'nope' in this upstream dataset (1 scene(s); `scenecomplete inspect` lists them)"
+    assert store.read_manifest("nope") is None
