@@ -46,6 +46,11 @@ from scenecomplete.storage.keys import check_relative_key, sha256_bytes
 from scenecomplete.storage.s3 import S3Options
 from scenecomplete.validation import check_scene_id
 
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not on Windows
+    fcntl = None
+
 if TYPE_CHECKING:
     import trimesh
 
@@ -414,14 +419,12 @@ class ArtifactStore:
         """Exclusive install of one scene's manifest: ``flock`` on a lock file beside it (released
         by the kernel if the holder dies, so there is no stale lock), or a lock in this process
         for ``memory://``."""
-        if not self._local:
+        if not self._local or fcntl is None:  # no flock (Windows): exact between threads, last-wins between processes
             with _memory_locks_guard:
                 lock = _memory_locks.setdefault(f"{self.url}/{scene_id}", threading.Lock())
             with lock:
                 yield
             return
-        import fcntl
-
         path = f"{self.path(self.scene_prefix(scene_id))}/{LOCK_NAME}"  # a dot name is no store key
         os.makedirs(os.path.dirname(path), exist_ok=True)
         descriptor = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)

@@ -115,6 +115,28 @@ def test_a_commit_stopped_at_any_write_then_rerun_is_consistent(template, tmp_pa
         assert stray_files(store, "boxes") == set()  # no obj_001/obj_002 of the three-box run
 
 
+def test_a_commit_killed_right_after_its_install_keeps_its_files(template, tmp_path, monkeypatch):
+    root = tmp_path / "store"
+    shutil.copytree(template, root)
+    store = ArtifactStore(f"file://{root}")
+    old = store.read_manifest("boxes")
+
+    def killed(self, replaced, new):
+        raise _Killed("after the install, before the replaced version is removed")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(ArtifactStore, "_remove_replaced", killed)
+        with pytest.raises(_Killed):
+            _new_run(store)
+    new = assert_consistent(store, "boxes")  # the install landed, and its files were kept
+    assert new.version != old.version and len(new.objects) == 1
+    assert stray_files(store, "boxes") == {
+        key for key in store.list(store.version_prefix("boxes", old.version))
+    }  # the replaced version, reachable from nothing
+    store.collect_garbage("boxes", older_than_s=0)
+    assert stray_files(store, "boxes") == set()
+
+
 # --------------------------------------------------------------------------- disk full
 class FullMemoryFileSystem(MemoryFileSystem):
     """memory:// whose scene folders sit on a disk with a byte budget: a write past it raises
