@@ -186,7 +186,7 @@ def run(
             frame = reader.read(scene_id).frame
         return reconstruct_frame(frame, pipeline, store, workers=workers)
 
-    with _captured_log() as log_text, Progress(console=console, transient=True) as progress:
+    with _RunLog() as log_text, Progress(console=console, transient=True) as progress:
         bar = progress.add_task("reconstructing", total=len(scene_ids))
 
         def report(result: SceneResult) -> None:
@@ -246,7 +246,7 @@ def _open_out(out: str):
         raise InputError(out, f"cannot open --out: {error}") from error
 
 
-class _captured_log:
+class _RunLog:
     """The library's log of one run, at debug level (tracebacks included), kept for OUT/runs/.
 
     The console shows one line per scene instead, so the library's records stop here rather

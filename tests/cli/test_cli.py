@@ -1,12 +1,19 @@
-"""The command line: help, inspect, run, and errors that name the problem."""
+"""The command line: help, inspect, run, and errors that name the problem on one line."""
 
 from __future__ import annotations
 
+import json
+import re
+
+import pytest
 from typer.testing import CliRunner
 
 from scenecomplete.cli import app
+from scenecomplete.model import SceneStatus
+from scenecomplete.storage import ArtifactStore
 from tests.flows.conftest import write_upstream_scene
 from tests.pipeline.simple_backends import box_frame
+from tests.support.plugins import SIMPLE_YAML, install_test_plugins, raising_yaml
 
 runner = CliRunner(env={"COLUMNS": "200"})
 
@@ -60,15 +67,6 @@ def test_the_dev_split_is_its_own_set_of_other_seeds(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------- a dataset run's failures
-
-import json  # noqa: E402 - the tests below only
-import re  # noqa: E402
-
-import pytest  # noqa: E402
-
-from scenecomplete.model import SceneStatus  # noqa: E402
-from scenecomplete.storage import ArtifactStore  # noqa: E402
-from tests.support.plugins import SIMPLE_YAML, install_test_plugins, raising_yaml  # noqa: E402
 
 
 @pytest.fixture

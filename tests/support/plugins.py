@@ -22,10 +22,15 @@ SimpleScale = SIMPLE["scale"]
 SimpleRegister = SIMPLE["register"]
 SimpleSelect = SIMPLE["select"]
 
-RAISES = {
-    "zero_division": lambda: 1 / 0,
-    "keyboard_interrupt": lambda: (_ for _ in ()).throw(KeyboardInterrupt()),
-}
+def _divide_by_zero() -> float:
+    return 1 / 0
+
+
+def _interrupt() -> None:
+    raise KeyboardInterrupt  # what Ctrl-C raises in the thread that waits on the step
+
+
+RAISES = {"zero_division": _divide_by_zero, "keyboard_interrupt": _interrupt}
 
 
 class RaisingGenerateConfig(BackendConfig):
