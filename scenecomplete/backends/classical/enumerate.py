@@ -24,7 +24,7 @@ class ClassicalEnumerateConfig(BackendConfig):
 
     stage: ClassVar[str] = "enumerate"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "2"
+    version: ClassVar[str] = "3"
 
     analysis: TabletopParams = Field(
         default_factory=TabletopParams,

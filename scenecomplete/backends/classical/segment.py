@@ -42,7 +42,7 @@ class ClassicalSegmentConfig(BackendConfig):
 
     stage: ClassVar[str] = "segment"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "2"
+    version: ClassVar[str] = "3"
 
     analysis: TabletopParams = Field(
         default_factory=TabletopParams,

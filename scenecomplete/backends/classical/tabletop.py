@@ -194,6 +194,15 @@ class TabletopParams(BaseModel):
         description="Widest occluder that may split one object in two, as a fraction of the image size.",
     )
     fill_radius: int = Field(default=8, ge=0, description="How far masks may grow into pixels without depth, pixels.")
+    halo_px: int = Field(
+        default=12,
+        ge=0,
+        description="Width of the band beside the table's surface where table-coloured pixels that read above "
+        "it are the table seen through the sensor's smoothed depth edge, pixels at the analysis resolution.",
+    )
+    halo_height: float = Field(
+        default=0.05, ge=0, description="Highest a table-coloured pixel of that band may read, metres."
+    )
 
     @model_validator(mode="after")
     def _heights_ordered(self) -> TabletopParams:
@@ -337,7 +346,7 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
         height = signed_distance(points.reshape(-1, 3), plane).reshape(depth.shape).astype(np.float32)
         height[~valid] = 0.0
         foreground, table_pixels, unlike_table, within_table = _foreground_on_table(
-            points, height, valid, coarse_normals, rgb_blur, plane, params
+            points, height, valid, coarse_normals, frame.rgb, rgb_blur, plane, params
         )
     else:
         height = None
@@ -585,6 +594,7 @@ def _foreground_on_table(
     height: np.ndarray,
     valid: np.ndarray,
     coarse_normals: np.ndarray,
+    rgb: np.ndarray,
     rgb_blur: np.ndarray,
     plane: np.ndarray,
     params: TabletopParams,
@@ -594,7 +604,7 @@ def _foreground_on_table(
     Args:
         points: ``(H, W, 3)`` camera-frame points; ``height``: ``(H, W)`` metres above the table;
         valid: pixels with depth; coarse_normals: ``(H/2, W/2, 3)`` normals of every surface;
-        rgb_blur: ``(H, W, 3)`` smoothed colour image.
+        rgb: ``(H, W, 3)`` colour image; rgb_blur: the same smoothed.
 
     Returns:
         ``foreground`` (standing objects, and flat ones told from the table by colour),
@@ -620,15 +630,50 @@ def _foreground_on_table(
     # (a wall meets the table's height along its foot, but faces sideways), have its colour
     # and form the regions that carry things.
     facing_up = at_table[::2, ::2] & (np.einsum("hwc,c->hw", coarse_normals, plane[:3].astype(np.float32)) > 0.85)
-    surface = _main_surface(facing_up & like_table[::2, ::2], rising[::2, ::2])
+    table_coloured = np.isfinite(colour_distance_sq) & (colour_distance_sq <= params.surface_colour_sigma**2)
+    halo = _depth_halo(
+        at_table & table_coloured,
+        table_coloured & valid & (height > min_height) & (height < params.halo_height),
+        rgb,
+        params,
+    )
+    rising = rising & ~halo
+    surface = _main_surface((facing_up & like_table[::2, ::2]) | halo[::2, ::2], rising[::2, ::2])
     over_table, within_table = _over_table(points, plane, points[::2, ::2][surface], valid)
-    standing = over_table & (height > min_height) & (height < params.max_height)
+    standing = over_table & (height > min_height) & (height < params.max_height) & ~halo
     # Pixels right next to a standing object mix its colour into the table's (blur,
     # antialiasing): they are the object's outline, not a flat object.
     outline = cv2.dilate(standing.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     flat = _open(over_table & at_table & unlike_table & ~outline, ~valid)
     foreground = _open(standing, ~valid) | flat
     return foreground, at_table & ~flat, unlike_table, within_table
+
+
+def _depth_halo(surface: np.ndarray, candidates: np.ndarray, rgb: np.ndarray, params: TabletopParams) -> np.ndarray:
+    """``(H, W)`` bool: the ``candidates`` (table-coloured pixels that read a little above the
+    table) within ``halo_px`` of the table's ``surface`` (both ``(H, W)`` bool) and reached from
+    it without crossing a colour edge of ``rgb`` (``(H, W, 3)``).
+
+    Structured-light and stereo sensors match windows of pixels, so their depth edges are
+    smoothed: beside an object, the table reads as a ramp up to the object's height over the
+    window's width (the object looks fatter in depth than in colour). In colour those pixels
+    are still the table's; taken for the object, they widen it and join neighbouring objects
+    along the strips of table between them.
+    """
+    width = params.halo_px
+    if width == 0 or not candidates.any():
+        return np.zeros_like(candidates)
+    size = 2 * width + 1
+    near = cv2.dilate(surface.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+    # An object whose colour the table's model admits still has a colour edge along its
+    # outline; the sensor's ramp does not.
+    lab = cv2.cvtColor(cv2.GaussianBlur(rgb, (3, 3), 0).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+    reach = candidates & near.astype(bool) & ~_colour_edges(lab, params.colour_edge)
+    _, labels = cv2.connectedComponents((reach | surface).astype(np.uint8), connectivity=4)
+    attached = np.zeros(labels.max() + 1, bool)
+    attached[np.unique(labels[surface])] = True
+    attached[0] = False
+    return reach & attached[labels]
 
 
 def _main_surface(table: np.ndarray, rising: np.ndarray) -> np.ndarray:
@@ -708,21 +753,28 @@ def _table_colour_distance(lab: np.ndarray, table: np.ndarray) -> np.ndarray:
     """``(H, W)`` float32: each pixel's squared Mahalanobis distance from the table's colour
     (in its standard deviations; infinite where the table has too few pixels to model).
 
-    The table's Lab colour is modelled as one Gaussian, estimated on its pixels and re-estimated
-    without the 3-sigma outliers (objects' lowest parts, flat objects). Lightness gets extra
-    variance, since shadows and lighting gradients change it more than hue.
+    The table's Lab colour is modelled as one Gaussian around the commonest colour of its
+    pixels, re-estimated without the 3-sigma outliers (objects' lowest parts, flat objects).
+    Lightness gets extra variance, since shadows and lighting gradients change it more than hue.
     """
     samples = lab[table]
     if len(samples) < 100:
         return np.full(table.shape, np.inf, np.float32)
     samples = samples[:: max(1, len(samples) // 20000)].astype(np.float64)
     extra = np.diag([4.0**2, 2.0**2, 2.0**2])
-    inside = np.ones(len(samples), bool)
-    for _ in range(2):
-        mean = samples[inside].mean(axis=0)
-        precision = np.linalg.inv(np.cov(samples[inside].T) + extra)
+    # Start from the commonest colour, not the mean: the lowest pixels of flat or dark objects
+    # can be a third of the samples, and a model started from all of them admits the objects.
+    cell = np.array([5.0, 3.0, 3.0])
+    bins, counts = np.unique(np.floor(samples / cell), axis=0, return_counts=True)
+    mean = (bins[np.argmax(counts)] + 0.5) * cell
+    precision = np.linalg.inv(np.diag(np.square(2.0 * cell)) + extra)
+    for _ in range(3):
         centred = samples - mean
         inside = np.einsum("ni,ij,nj->n", centred, precision, centred) < 9.0
+        if inside.sum() < 10:  # scattered colours, no mode to refine: keep the wide start
+            break
+        mean = samples[inside].mean(axis=0)
+        precision = np.linalg.inv(np.cov(samples[inside].T) + extra)
     centred = (lab - mean.astype(np.float32)).reshape(-1, 3)
     return np.einsum("ni,ij,nj->n", centred, precision.astype(np.float32), centred).reshape(table.shape)
 
