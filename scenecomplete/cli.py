@@ -170,7 +170,7 @@ def run(
     pipeline = _pipeline_config(profile, seeds, set_, config)
     for wanted in scene or []:
         check_scene_id(wanted, "--scene")
-    reader = open_dataset(input, layout)
+    reader = open_dataset(input, layout, limits=pipeline.ingest.limits)
     store = _open_out(out)
     scene_ids = reader.scene_ids()
     if scene:

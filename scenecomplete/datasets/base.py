@@ -9,6 +9,7 @@ from typing import Any, ClassVar
 
 import fsspec
 
+from scenecomplete.datasets.limits import DEFAULT_LIMITS, FrameLimits
 from scenecomplete.errors import InputError
 from scenecomplete.model import SceneSample
 
@@ -23,6 +24,9 @@ class DatasetReader(ABC):
     name: ClassVar[str]
     """Registry name, e.g. ``"bop"``."""
 
+    limits: FrameLimits = DEFAULT_LIMITS
+    """Caps and plausibility bounds every frame read must meet (:func:`open_dataset` sets them)."""
+
     def __init__(self, url: str) -> None:
         self.url = str(url).rstrip("/")
         self.fs, self.root = fsspec.core.url_to_fs(self.url)
@@ -33,6 +37,11 @@ class DatasetReader(ABC):
     @abstractmethod
     def detect(cls, url: str) -> bool:
         """Whether ``url`` looks like this layout (checks a few marker files, reads nothing big)."""
+
+    @classmethod
+    def near_miss(cls, url: str) -> InputError | None:
+        """Where ``url`` is almost this layout, the error that says what is missing; else None."""
+        return None
 
     @abstractmethod
     def scene_ids(self) -> list[str]:
@@ -61,12 +70,22 @@ def available_readers() -> dict[str, type[DatasetReader]]:
     return readers
 
 
-def open_dataset(url: str, layout: str | None = None, **options: Any) -> DatasetReader:
+def open_dataset(
+    url: str, layout: str | None = None, *, limits: FrameLimits | None = None, **options: Any
+) -> DatasetReader:
     """Open ``url`` with the named reader, or the one that recognises its layout.
 
-    ``options`` go to the reader (e.g. ``camera="kinect"`` for GraspNet-1B, ``splits=["test"]``
-    for BOP).
+    ``limits`` bound every frame the reader reads (default: :class:`FrameLimits`'s defaults;
+    a pipeline passes ``config.ingest.limits``). ``options`` go to the reader (e.g.
+    ``camera="kinect"`` for GraspNet-1B, ``splits=["test"]`` for BOP).
     """
+    reader = _open_reader(url, layout, **options)
+    if limits is not None:
+        reader.limits = limits
+    return reader
+
+
+def _open_reader(url: str, layout: str | None, **options: Any) -> DatasetReader:
     fs, root = fsspec.core.url_to_fs(str(url))
     if not fs.exists(root):
         raise InputError(url, "path does not exist")
@@ -77,6 +96,10 @@ def open_dataset(url: str, layout: str | None = None, **options: Any) -> Dataset
         return readers[layout](url, **options)
     matches = [name for name, reader in sorted(readers.items()) if reader.detect(str(url))]
     if not matches:
+        for reader in readers.values():
+            missing = reader.near_miss(str(url))
+            if missing is not None:
+                raise missing
         raise InputError(
             url,
             "unknown dataset layout: expected an upstream SceneComplete folder (rgb.png, depth.png, "

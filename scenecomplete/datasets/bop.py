@@ -148,7 +148,7 @@ class BopReader(DatasetReader):
         self._json_cache: OrderedDict[str, Any] = OrderedDict()
 
     def __reduce__(self):  # travels to another worker as its arguments, not its lock and caches
-        return (type(self), (self.url, self.splits, self.models_folder))
+        return (type(self), (self.url, self.splits, self.models_folder), {"limits": self.limits})
 
     @classmethod
     def detect(cls, url: str) -> bool:
@@ -216,10 +216,11 @@ class BopReader(DatasetReader):
         camera_url = join_url(scene_url, CAMERA_FILE)
         K, depth_scale = self._camera(camera_url, im_id)
         depth_url = join_url(scene_url, "depth", f"{image}.png")
-        rgb = read_rgb(rgb_url)
-        depth_m = read_depth(depth_url, depth_scale / 1000.0)
+        rgb = read_rgb(rgb_url, self.limits)
+        depth_m = read_depth(depth_url, depth_scale / 1000.0, self.limits)
         frame = build_frame(
-            scene_id, rgb, depth_m, K, rgb_url=rgb_url, depth_url=depth_url, camera_url=camera_url, source=rgb_url
+            scene_id, rgb, depth_m, K, rgb_url=rgb_url, depth_url=depth_url, camera_url=camera_url, source=rgb_url,
+            limits=self.limits,
         )
         ground_truth = self._ground_truth(scene_path, scene_url, im_id, rgb_url, frame.shape)
         if ground_truth is not None:
@@ -340,7 +341,7 @@ class BopReader(DatasetReader):
         if not folder_exists:
             return None
         url = join_url(scene_url, folder, _mask_file_name(im_id, gt_index))
-        mask = read_label_image(url)
+        mask = read_label_image(url, self.limits)
         check_image_size(mask, shape, url, rgb_url)
         return mask > 0
 

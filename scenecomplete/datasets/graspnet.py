@@ -179,7 +179,7 @@ class GraspNetReader(DatasetReader):
         self._model_checked: set[int] = set()
 
     def __reduce__(self):  # travels to another worker as its arguments, not its caches
-        return (type(self), (self.url, self.camera, self.scenes))
+        return (type(self), (self.url, self.camera, self.scenes), {"limits": self.limits})
 
     @classmethod
     def detect(cls, url: str) -> bool:
@@ -237,12 +237,13 @@ class GraspNetReader(DatasetReader):
         meta_url = join_url(self.url, camera_dir, "meta", f"{frame_name}.mat")
 
         meta = read_graspnet_meta(meta_url)
-        rgb = read_rgb(rgb_url)
-        depth_m = read_depth(depth_url, 1.0 / meta.factor_depth)
+        rgb = read_rgb(rgb_url, self.limits)
+        depth_m = read_depth(depth_url, 1.0 / meta.factor_depth, self.limits)
         frame = build_frame(
-            scene_id, rgb, depth_m, meta.K, rgb_url=rgb_url, depth_url=depth_url, camera_url=meta_url, source=rgb_url
+            scene_id, rgb, depth_m, meta.K, rgb_url=rgb_url, depth_url=depth_url, camera_url=meta_url, source=rgb_url,
+            limits=self.limits,
         )
-        label = read_label_image(label_url)
+        label = read_label_image(label_url, self.limits)
         check_image_size(label, rgb.shape[:2], label_url, rgb_url)
 
         objects = []

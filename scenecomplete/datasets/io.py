@@ -1,36 +1,155 @@
-"""Reading the files of a dataset, with errors that name the file and the problem."""
+"""Reading the files of a dataset, with errors that name the file and the problem.
+
+Every read is bounded before it allocates: a file must be a regular file (a FIFO would block
+forever, a device never end) no larger than ``max_file_bytes``, and an image's header must
+claim no more than ``max_pixels`` before it is decoded (see :mod:`scenecomplete.datasets.limits`).
+"""
 
 from __future__ import annotations
 
+import io
 import json
+import os
+import stat
+import struct
+import warnings
 from typing import TYPE_CHECKING, Any
 
 import fsspec
 import numpy as np
 
-from scenecomplete.errors import InputError
+from scenecomplete.datasets.limits import DEFAULT_LIMITS, FrameLimits, check_camera, check_depth_units, check_pixels
+from scenecomplete.errors import InputError, LimitExceeded
 
 if TYPE_CHECKING:
     from scenecomplete.model import CameraIntrinsics, Pose, RGBDFrame
 
+_SPECIAL_FILES = (
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+)
 
-def read_file_bytes(url: str) -> bytes:
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _check_regular(url: str, mode: int, size: int, max_bytes: int) -> None:
+    if stat.S_ISDIR(mode):
+        raise InputError(url, "is a directory, expected a file")
+    for test, kind in _SPECIAL_FILES:
+        if test(mode):
+            raise InputError(url, f"is {kind}, not a regular file: refused, reading it could block or never end")
+    if size > max_bytes:
+        raise LimitExceeded(
+            url,
+            f"file is {size:,} bytes, over the limit of {max_bytes:,} bytes (ingest.limits.max_file_bytes)",
+        )
+
+
+def read_file_bytes(url: str, max_bytes: int = DEFAULT_LIMITS.max_file_bytes) -> bytes:
+    """The contents of a regular file of at most ``max_bytes`` bytes.
+
+    A local path is checked by ``stat`` before it is opened, and again on the open descriptor
+    (opened non-blocking, so a FIFO swapped in between cannot block either).
+    """
+    from fsspec.implementations.local import LocalFileSystem
+
+    fs, path = fsspec.core.url_to_fs(url)
+    if isinstance(fs, LocalFileSystem):
+        return _read_local(url, path, max_bytes)
     try:
-        with fsspec.open(url, "rb") as handle:
-            return handle.read()
+        info = fs.info(path)
+    except FileNotFoundError as error:
+        raise InputError(url, "file does not exist") from error
+    if info.get("type") == "directory":
+        raise InputError(url, "is a directory, expected a file")
+    _check_regular(url, stat.S_IFREG, int(info.get("size") or 0), max_bytes)
+    try:
+        with fs.open(path, "rb") as handle:
+            data = handle.read(max_bytes + 1)
     except FileNotFoundError as error:
         raise InputError(url, "file does not exist") from error
     except IsADirectoryError as error:
         raise InputError(url, "is a directory, expected a file") from error
+    _check_regular(url, stat.S_IFREG, len(data), max_bytes)
+    return data
 
 
-def read_rgb(url: str) -> np.ndarray:
-    """An 8-bit colour image as ``(H, W, 3)`` uint8 RGB (grey is expanded, alpha dropped)."""
+def _read_local(url: str, path: str, max_bytes: int) -> bytes:
+    try:
+        before = os.stat(path)
+    except FileNotFoundError as error:
+        raise InputError(url, "file does not exist") from error
+    except OSError as error:
+        raise InputError(url, f"cannot be read ({error.strerror or error})") from error
+    _check_regular(url, before.st_mode, before.st_size, max_bytes)
+    try:
+        descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError as error:
+        raise InputError(url, "file does not exist") from error
+    except OSError as error:
+        raise InputError(url, f"cannot be read ({error.strerror or error})") from error
+    with os.fdopen(descriptor, "rb") as handle:
+        after = os.fstat(handle.fileno())
+        _check_regular(url, after.st_mode, after.st_size, max_bytes)
+        try:
+            data = handle.read(max_bytes + 1)
+        except OSError as error:
+            raise InputError(url, f"cannot be read ({error.strerror or error})") from error
+    _check_regular(url, stat.S_IFREG, len(data), max_bytes)
+    return data
+
+
+def image_size(data: bytes, url: str) -> tuple[int, int]:
+    """``(width, height)`` from an image file's header, without decoding its pixels."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not data:
+        raise InputError(url, "not a readable image: the file is empty (0 bytes)")
+    if data[:8] == _PNG_SIGNATURE and data[12:16] == b"IHDR" and len(data) >= 24:
+        # Read directly, so an enormous PNG is reported with its size, not as PIL's bomb error.
+        return struct.unpack(">II", data[16:24])
+    # PIL's own decompression-bomb guard (Image.MAX_IMAGE_PIXELS) is left as it is: it warns
+    # above it and raises above twice it. The warning is silenced because max_pixels, which may
+    # not exceed PIL's limit, is checked right after from the same header; the error is a
+    # header past twice PIL's limit, so over max_pixels too.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        try:
+            with Image.open(io.BytesIO(data)) as image:
+                return image.size
+        except Image.DecompressionBombError as error:
+            raise LimitExceeded(
+                url, f"image header claims more than {2 * Image.MAX_IMAGE_PIXELS / 1e6:.0f} megapixels, over the "
+                "limit (ingest.limits.max_pixels)"
+            ) from error
+        except UnidentifiedImageError as error:
+            raise InputError(url, "not a readable image: no known image format in its header") from error
+        except (OSError, SyntaxError, ValueError, struct.error) as error:
+            raise InputError(url, f"not a readable image: its header is corrupt ({error})") from error
+
+
+def decode_image(url: str, limits: FrameLimits = DEFAULT_LIMITS) -> np.ndarray:
+    """An image file decoded as it is stored (dtype and channels kept, colour in BGR order).
+
+    The file is refused from its size and its header before any pixel is decoded.
+    """
     import cv2
 
-    image = cv2.imdecode(np.frombuffer(read_file_bytes(url), np.uint8), cv2.IMREAD_UNCHANGED)
+    data = read_file_bytes(url, limits.max_file_bytes)
+    width, height = image_size(data, url)
+    check_pixels(width, height, url, limits)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
-        raise InputError(url, "not a readable image")
+        raise InputError(url, f"not a readable image: its {width}x{height} pixel data is truncated or corrupt")
+    return image
+
+
+def read_rgb(url: str, limits: FrameLimits = DEFAULT_LIMITS) -> np.ndarray:
+    """An 8-bit colour image as ``(H, W, 3)`` uint8 RGB (grey is expanded, alpha dropped)."""
+    image = decode_image(url, limits)
     if image.dtype != np.uint8:
         raise InputError(url, f"colour image must be 8-bit, got {image.dtype}")
     if image.ndim == 2:
@@ -42,15 +161,11 @@ def read_rgb(url: str) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, ::-1])
 
 
-def read_depth(url: str, metres_per_unit: float) -> np.ndarray:
+def read_depth(url: str, metres_per_unit: float, limits: FrameLimits = DEFAULT_LIMITS) -> np.ndarray:
     """A 16-bit depth PNG as float32 metres; 0 stays 0 (no return)."""
-    import cv2
-
     if not np.isfinite(metres_per_unit) or metres_per_unit <= 0:
         raise InputError(url, f"depth scale must be positive, got {metres_per_unit}")
-    image = cv2.imdecode(np.frombuffer(read_file_bytes(url), np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise InputError(url, "not a readable image")
+    image = decode_image(url, limits)
     if image.ndim != 2:
         raise InputError(url, f"depth image must be single-channel, got shape {image.shape}")
     if image.dtype != np.uint16:
@@ -58,13 +173,9 @@ def read_depth(url: str, metres_per_unit: float) -> np.ndarray:
     return (image.astype(np.float32) * np.float32(metres_per_unit)).astype(np.float32)
 
 
-def read_label_image(url: str) -> np.ndarray:
+def read_label_image(url: str, limits: FrameLimits = DEFAULT_LIMITS) -> np.ndarray:
     """A single-channel integer label or mask image (uint8 or uint16)."""
-    import cv2
-
-    image = cv2.imdecode(np.frombuffer(read_file_bytes(url), np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise InputError(url, "not a readable image")
+    image = decode_image(url, limits)
     if image.ndim != 2:
         raise InputError(url, f"label image must be single-channel, got shape {image.shape}")
     if image.dtype not in (np.uint8, np.uint16):
@@ -223,6 +334,7 @@ def build_frame(
     depth_url: str,
     camera_url: str,
     source: str,
+    limits: FrameLimits = DEFAULT_LIMITS,
 ) -> "RGBDFrame":
     """An :class:`RGBDFrame` from decoded arrays, each problem reported against its own file.
 
@@ -233,6 +345,7 @@ def build_frame(
         K: ``(3, 3)`` intrinsic matrix in pixels.
         rgb_url, depth_url, camera_url: the files the arrays came from, for messages.
         source: what the frame as a whole came from (recorded on the frame).
+        limits: the plausibility bounds of the camera and the depth units (with their overrides).
     """
     from scenecomplete.model import RGBDFrame
     from scenecomplete.validation import check_scene_id
@@ -241,5 +354,7 @@ def build_frame(
     check_image_size(depth_m, rgb.shape[:2], depth_url, rgb_url)
     if not np.any(np.isfinite(depth_m) & (depth_m > 0)):
         raise InputError(depth_url, "depth is zero or NaN everywhere: no valid measurement")
+    check_depth_units(depth_m, depth_url, limits)
     intrinsics = make_intrinsics(K, width=rgb.shape[1], height=rgb.shape[0], source=camera_url)
+    check_camera(K, rgb.shape[1], rgb.shape[0], camera_url, limits)
     return RGBDFrame(scene_id=scene_id, rgb=rgb, depth=depth_m, intrinsics=intrinsics, source=source)

@@ -123,23 +123,42 @@ class UpstreamReader(DatasetReader):
         self._lock = threading.Lock()
 
     def __reduce__(self):  # travels to another worker as its arguments, not its lock and caches
-        return (type(self), (self.url,))
+        return (type(self), (self.url,), {"limits": self.limits})
 
     @classmethod
     def detect(cls, url: str) -> bool:
-        """True when all three frame files are in ``url`` or in one of its immediate subfolders."""
+        """True when all three frame files are in ``url`` or in one of its immediate subfolders.
+
+        A frame file that is a folder still counts: reading it then says so, naming it.
+        """
         try:
             fs, root = fsspec.core.url_to_fs(str(url))
             required = set(FRAME_FILES)
             children = list_children(fs, root)
-            if required <= {name for name, is_dir in children if not is_dir}:
+            if required <= {name for name, _ in children}:
                 return True
             for name, is_dir in children:
-                if is_dir and required <= {n for n, d in list_children(fs, f"{root}/{name}") if not d}:
+                if is_dir and required <= {n for n, _ in list_children(fs, f"{root}/{name}")}:
                     return True
         except (OSError, ValueError):  # an unreachable or odd URL is simply not this layout
             return False
         return False
+
+    @classmethod
+    def near_miss(cls, url: str) -> InputError | None:
+        """A folder holding some of the frame files but not all: the first missing one."""
+        try:
+            fs, root = fsspec.core.url_to_fs(str(url))
+            present = {name for name, _ in list_children(fs, root)}
+        except (OSError, ValueError):
+            return None
+        missing = [name for name in FRAME_FILES if name not in present]
+        if not present & set(FRAME_FILES) or not missing:
+            return None
+        return InputError(
+            join_url(str(url), missing[0]),
+            f"file does not exist (a frame folder holds {', '.join(FRAME_FILES)}; this one lacks {', '.join(missing)})",
+        )
 
     def _scene_folders(self) -> dict[str, str]:
         """Scene id -> frame folder URL; lists folders, reads no file."""
@@ -173,9 +192,10 @@ class UpstreamReader(DatasetReader):
         depth_url = join_url(folder_url, DEPTH_FILE)
         camera_url = join_url(folder_url, CAMERA_FILE)
         K = read_matrix_text(camera_url, (3, 3))
-        rgb = read_rgb(rgb_url)
-        depth_m = read_depth(depth_url, METRES_PER_DEPTH_UNIT)
+        rgb = read_rgb(rgb_url, self.limits)
+        depth_m = read_depth(depth_url, METRES_PER_DEPTH_UNIT, self.limits)
         frame = build_frame(
-            scene_id, rgb, depth_m, K, rgb_url=rgb_url, depth_url=depth_url, camera_url=camera_url, source=folder_url
+            scene_id, rgb, depth_m, K, rgb_url=rgb_url, depth_url=depth_url, camera_url=camera_url, source=folder_url,
+            limits=self.limits,
         )
         return SceneSample(frame=frame, ground_truth=None, dataset=self.name)

@@ -8,6 +8,7 @@ from typing import Any, Mapping
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serializer, field_validator
 
+from scenecomplete.datasets.limits import FrameLimits
 from scenecomplete.errors import ConfigError
 from scenecomplete.geometry.depth_filter import DepthFilterParams
 from scenecomplete.stages.registry import STAGES, BackendConfig, load_backend_config
@@ -39,6 +40,10 @@ class IngestConfig(BaseModel):
     filter_depth: bool = Field(default=True, description="Remove flying pixels and speckle from real-sensor depth.")
     depth_filter: DepthFilterParams = Field(
         default_factory=DepthFilterParams, description="Thresholds of the depth filter (geometry.depth_filter)."
+    )
+    # Limits only refuse a frame or let it through unchanged, so they are in no artifact key.
+    limits: FrameLimits = Field(
+        default_factory=FrameLimits, description="Caps and plausibility bounds a frame must meet (datasets.limits)."
     )
 
 
