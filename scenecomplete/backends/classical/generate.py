@@ -22,7 +22,7 @@ import hashlib
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
@@ -118,6 +118,10 @@ class ClassicalGenerateConfig(BackendConfig):
     min_voxel: float = Field(default=0.0025, gt=0, description="Smallest voxel edge, metres.")
     max_voxel: float = Field(default=0.008, gt=0, description="Largest voxel edge, metres.")
     back_extent: float = Field(default=0.8, gt=0, description="How deep the hidden back may be, in object sizes.")
+    max_voxels: int = Field(
+        default=4_000_000, ge=1000,
+        description="Most voxels an object's grid may have (about 100 bytes each); a larger object fails, named.",
+    )
     max_faces: int = Field(default=5000, ge=100, description="Meshes with more faces are decimated (kept closed).")
     table_margin: float | None = Field(
         default=None,
@@ -156,6 +160,12 @@ class ClassicalGenerateConfig(BackendConfig):
         if unknown or not value:
             raise ValueError(f"unknown families {unknown} (known: {', '.join(FAMILIES)})")
         return value
+
+    def key_params(self) -> dict[str, Any]:
+        # The voxel cap refuses an object or lets it through unchanged: it is in no key.
+        params = super().key_params()
+        params.pop("max_voxels", None)
+        return params
 
     def build(self) -> ClassicalGenerator:
         return ClassicalGenerator(self)
@@ -210,6 +220,8 @@ class ClassicalGenerator:
                 cells_across=cells_across,
                 voxel_range=(self.config.min_voxel, self.config.max_voxel),
                 back_extent=self.config.back_extent,
+                max_voxels=self.config.max_voxels,
+                name=f"scene {request.context.frame.scene_id}, object {request.object_index}",
                 **evidence,
             )
 

@@ -22,6 +22,7 @@ from skimage.measure import marching_cubes
 from scenecomplete.backends.classical.shapes.freespace import FreeSpace
 from scenecomplete.backends.classical.shapes.support import SupportFrame, support_frame
 from scenecomplete.backends.classical.shapes.thickness import beyond_reach
+from scenecomplete.errors import LimitExceeded
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,6 +169,8 @@ def observe(
     neighbour_skin: np.ndarray | None = None,
     see_through: float = 0.0,
     seen_into: float = 0.0,
+    max_voxels: int | None = None,
+    name: str = "object",
 ) -> Observation:
     """Build an object's :class:`Observation`.
 
@@ -194,6 +197,12 @@ def observe(
         see_through: fraction of the object's filled silhouette the camera sees through
             (kept in the observation for the thin-walled test).
         seen_into: fraction of the visible interior behind the silhouette edge's plane (ditto).
+        max_voxels: the most voxels the grid may have; a larger grid is refused before any of
+            it is allocated (the grid's arrays cost about 100 bytes a voxel). None: no limit.
+        name: what the points are, for the message of that refusal.
+
+    Raises:
+        LimitExceeded: the grid would be larger than ``max_voxels``.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     points = points[np.all(np.isfinite(points), axis=1)]
@@ -211,6 +220,14 @@ def observe(
     lower = np.array([low[0] - pad, low[1] - pad - 0.15 * size, 0.5 * voxel if frame.has_table else low[2] - pad])
     upper = np.array([high[0] + back_extent * size + pad, high[1] + pad + 0.15 * size, high[2] + pad])
     shape = tuple(int(n) for n in np.ceil((upper - lower) / voxel).astype(int) + 1)
+    count = int(np.prod(np.array(shape, dtype=np.float64)))
+    if max_voxels is not None and count > max_voxels:
+        raise LimitExceeded(
+            name,
+            f"its voxel grid would be {shape[0]}x{shape[1]}x{shape[2]} ({count / 1e6:.1f} million voxels of "
+            f"{voxel * 1000:.1f} mm), over the limit of {max_voxels / 1e6:.1f} million (generate.max_voxels): "
+            f"the observed points span {size:.2f} m",
+        )
     grid = VoxelGrid(origin=lower, voxel=voxel, shape=shape)  # type: ignore[arg-type]
 
     centers_cam = frame.to_camera(grid.centers().reshape(-1, 3))
