@@ -15,6 +15,8 @@ import uuid
 import numpy as np
 import pytest
 
+from scenecomplete.errors import StorageError
+from scenecomplete.pipeline import steps
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.runner import reconstruct_frame
 from scenecomplete.storage import ArtifactStore
@@ -112,8 +114,6 @@ def test_a_damaged_cache_entry_is_recomputed(case, caplog):
 
 
 def test_a_storage_outage_while_checking_is_raised_not_recomputed(monkeypatch):
-    from scenecomplete.errors import StorageError
-
     store = ArtifactStore(f"memory://cache-{uuid.uuid4().hex}")
     reconstruct_frame(box_frame(), _config(), store)
     real = ArtifactStore.get_bytes
@@ -131,8 +131,6 @@ def test_a_storage_outage_while_checking_is_raised_not_recomputed(monkeypatch):
 
 def test_a_damaged_result_does_not_count_as_stored():
     # The GPU executor skips the GPU slot for stored results; a damaged one is computed on the GPU.
-    from scenecomplete.pipeline import steps
-
     store = ArtifactStore(f"memory://cache-{uuid.uuid4().hex}")
     manifest = reconstruct_frame(box_frame(), _config(), store)
     config = _config().stage("enumerate")
