@@ -9,6 +9,7 @@ from prefect import task
 from scenecomplete.datasets import open_dataset
 from scenecomplete.model import FrameRef, SceneManifest
 from scenecomplete.pipeline.config import IngestConfig, PipelineConfig
+from scenecomplete.pipeline.executor import failing_as
 from scenecomplete.pipeline.graph import reconstruct_scene
 from scenecomplete.pipeline.steps import ingest_frame
 from scenecomplete.storage import ArtifactStore
@@ -43,6 +44,9 @@ def reconstruct_scene_task(
     run out again.
     """
     started_at = time.time()
-    frame = open_dataset(dataset_url, layout).read(scene_id).frame
-    frame_ref = ingest_frame(store, frame, config.ingest)
+    # Tagged as the CLI's are, so a failed scene's record says where it stopped.
+    with failing_as("read"):
+        frame = open_dataset(dataset_url, layout).read(scene_id).frame
+    with failing_as("ingest"):
+        frame_ref = ingest_frame(store, frame, config.ingest)
     return reconstruct_scene(frame_ref, config, store, MeteredExecutor(), started_at=started_at)

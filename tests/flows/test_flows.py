@@ -47,6 +47,7 @@ def test_dataset_flow_reconstructs_skips_and_records_failures(box_dataset, tmp_p
     store = ArtifactStore(out)
     failed = store.read_manifest("scene1")
     assert failed.status is SceneStatus.FAILED and "depth.png" in failed.message
+    assert (failed.failure.stage, failed.failure.error) == ("read", "InputError")
     assert store.read_manifest("scene0").status is SceneStatus.COMPLETE
 
     # Fix the input and rerun: committed scenes are skipped, the failed one is finished.
