@@ -33,7 +33,9 @@ from scenecomplete.benchmark.baselines import LABELS
 from scenecomplete.benchmark.run import aggregate
 from scenecomplete.datasets import open_dataset
 from scenecomplete.evaluation import MetricsConfig
+from scenecomplete.model import SceneFailure
 from scenecomplete.pipeline.config import PipelineConfig
+from scenecomplete.pipeline.dataset import run_scenes
 from scenecomplete.storage import ArtifactStore
 from tasks.evaluate import score_scene_task
 from tasks.retry import retry_options
@@ -81,17 +83,21 @@ def evaluate_dataset(
     scorable = [o.scene_id for o in summary.outcomes if o.status in SCORED]
     score = score_scene_task.with_options(**retry_options())
     submit = lambda s: score.submit(dataset_url, layout, s, store, list(baselines), metrics)
-    for scene_id, future, _ in bounded(scorable, max_in_flight, submit):
-        try:
-            record = future.result()
-        except Exception as error:  # noqa: BLE001 - one scene's failure is recorded, not raised
-            problems[scene_id] = f"{type(error).__name__}: {error}"
-            logger.error("scoring %s failed: %s", scene_id, problems[scene_id])
+
+    def unscored(scene_id: str, failure: SceneFailure) -> str:
+        # The scene's reconstruction stands (it is committed); only its scores are missing.
+        problems[scene_id] = f"{failure.error}: {failure.message}"
+        logger.error("scoring %s failed: %s", scene_id, problems[scene_id])
+        return ""
+
+    finished = ((scene_id, future.result) for scene_id, future, _ in bounded(scorable, max_in_flight, submit))
+    for result in run_scenes(finished, unscored, scene_ids=scorable).results:
+        if result.failure is not None:
             continue
-        if record is None:
-            problems[scene_id] = "no ground truth"
+        if result.value is None:
+            problems[result.scene_id] = "no ground truth"
         else:
-            raw[scene_id], records[scene_id] = record, finite(record)
+            raw[result.scene_id], records[result.scene_id] = result.value, finite(result.value)
 
     methods = ["pipeline", *baselines]
     ordered = [raw[o.scene_id] for o in summary.outcomes if o.scene_id in raw]  # NaN-aware means
