@@ -109,3 +109,29 @@ def test_a_reader_keeps_its_limits_when_it_travels_to_another_worker(tmp_path):
     limits = FrameLimits(accept_camera=True, max_pixels=123_456)
     reader = open_dataset(str(write_frame(tmp_path / "good")), limits=limits)
     assert pickle.loads(pickle.dumps(reader)).limits == limits
+
+
+@pytest.mark.parametrize("fixture", ["upstream_folder", "graspnet_root", "bop_root"])
+class TestEveryReader:
+    """The limits bind every layout's reader, not only the upstream one."""
+
+    def first(self, request, fixture, limits):
+        reader = open_dataset(str(request.getfixturevalue(fixture)), limits=limits)
+        return reader.read(reader.scene_ids()[0])
+
+    def test_the_pixel_cap_refuses_the_colour_image(self, request, fixture):
+        with pytest.raises(LimitExceeded) as caught:
+            self.first(request, fixture, FrameLimits(max_pixels=100))
+        assert "rgb" in caught.value.source and "max_pixels" in caught.value.problem
+
+    def test_the_camera_bounds_apply_with_their_override(self, request, fixture):
+        # The synthetic frame's fx / width is 60 / 64.
+        with pytest.raises(InputError, match="focal length fx"):
+            self.first(request, fixture, FrameLimits(min_focal_ratio=1.0, max_focal_ratio=2.0))
+        self.first(request, fixture, FrameLimits(min_focal_ratio=1.0, max_focal_ratio=2.0, accept_camera=True))
+
+    def test_the_depth_unit_bounds_apply_with_their_override(self, request, fixture):
+        # Its depth lies between 0.547 and 0.8 m.
+        with pytest.raises(InputError, match="depth is not in millimetres"):
+            self.first(request, fixture, FrameLimits(min_depth_m=0.9, max_depth_m=30.0))
+        self.first(request, fixture, FrameLimits(min_depth_m=0.9, max_depth_m=30.0, accept_depth_units=True))
