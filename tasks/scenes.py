@@ -25,7 +25,7 @@ def ingest_task(
 
     Retried like a stage: the dataset may live on the same object store as the results.
     """
-    return ingest_frame(store, open_dataset(dataset_url, layout).read(scene_id).frame, ingest)
+    return ingest_frame(store, open_dataset(dataset_url, layout, limits=ingest.limits).read(scene_id).frame, ingest)
 
 
 @task(name="reconstruct-scene", task_run_name="scene-{scene_id}", **retry_options({}))
@@ -46,7 +46,7 @@ def reconstruct_scene_task(
     started_at = time.time()
     # Tagged as the CLI's are, so a failed scene's record says where it stopped.
     with failing_as("read"):
-        frame = open_dataset(dataset_url, layout).read(scene_id).frame
+        frame = open_dataset(dataset_url, layout, limits=config.ingest.limits).read(scene_id).frame
     with failing_as("ingest"):
         frame_ref = ingest_frame(store, frame, config.ingest)
     return reconstruct_scene(frame_ref, config, store, MeteredExecutor(), started_at=started_at)
