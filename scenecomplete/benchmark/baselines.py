@@ -22,12 +22,16 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from scenecomplete.errors import LimitExceeded
 from scenecomplete.geometry.plane import fit_plane_ransac, orient_plane, signed_distance
 from scenecomplete.model import RGBDFrame, SceneSample
 from scenecomplete.stages.shared import lift_mask
 
 MIN_POINTS = 8
 PARTIAL_VOXEL = 0.005
+MAX_SHELL_VOXELS = 16_000_000
+"""Most voxels of one PartialDecomp grid (a 0.8 m cube at 5 mm, about 10 bytes a voxel): a mask
+whose points reach far into the background would otherwise size the grid by that distance."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,7 +91,16 @@ def _voxel_shell(points: np.ndarray) -> trimesh.Trimesh | None:
         return None
     origin = points.min(axis=0) - 2 * PARTIAL_VOXEL
     index = np.floor((points - origin) / PARTIAL_VOXEL).astype(int)
-    grid = np.zeros(index.max(axis=0) + 3, dtype=bool)
+    shape = index.max(axis=0) + 3
+    if np.prod(shape.astype(np.float64)) > MAX_SHELL_VOXELS:
+        span = points.max(axis=0) - points.min(axis=0)
+        raise LimitExceeded(
+            "PartialDecomp",
+            f"an object's observed points span {span[0]:.2f} x {span[1]:.2f} x {span[2]:.2f} m, a voxel grid of "
+            f"{'x'.join(map(str, shape))} at {PARTIAL_VOXEL * 1000:g} mm, over the limit of "
+            f"{MAX_SHELL_VOXELS / 1e6:g} million voxels",
+        )
+    grid = np.zeros(shape, dtype=bool)
     grid[tuple(index.T)] = True
     grid = ndimage.binary_dilation(grid)
     vertices, faces, _, _ = marching_cubes(np.pad(grid, 1).astype(np.float32), level=0.5)
@@ -101,7 +114,10 @@ def _per_object(sample: SceneSample, close) -> Reconstruction:
     masks = _gt_masks(sample)
     meshes, kept, sources = [], [], []
     for index, mask in enumerate(masks):
-        closed = close(lift_mask(frame.depth, frame.intrinsics, mask))
+        try:
+            closed = close(lift_mask(frame.depth, frame.intrinsics, mask))
+        except LimitExceeded as error:
+            raise LimitExceeded(f"scene {frame.scene_id}, ground-truth object {index}", error.problem) from error
         if closed is not None:
             meshes.append(closed)
             kept.append(mask)
