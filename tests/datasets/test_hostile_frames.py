@@ -135,3 +135,16 @@ class TestEveryReader:
         with pytest.raises(InputError, match="depth is not in millimetres"):
             self.first(request, fixture, FrameLimits(min_depth_m=0.9, max_depth_m=30.0))
         self.first(request, fixture, FrameLimits(min_depth_m=0.9, max_depth_m=30.0, accept_depth_units=True))
+
+
+def test_a_jpeg_header_past_pils_own_guard_is_over_the_cap(tmp_path):
+    import struct
+
+    # SOI, a baseline frame header claiming 60000x60000, a scan header, no image data.
+    frame = b"\xff\xc0" + struct.pack(">HBHHB", 17, 8, 60000, 60000, 3) + b"\x01\x11\x00\x02\x11\x00\x03\x11\x00"
+    scan = b"\xff\xda" + struct.pack(">HB", 12, 3) + b"\x01\x00\x02\x11\x03\x11\x00\x3f\x00"
+    path = tmp_path / "rgb.jpg"
+    path.write_bytes(b"\xff\xd8" + frame + scan + b"\x00" * 10 + b"\xff\xd9")
+    with pytest.raises(LimitExceeded) as caught:
+        read_rgb(str(path))
+    assert caught.value.source == str(path) and "ingest.limits.max_pixels" in caught.value.problem
