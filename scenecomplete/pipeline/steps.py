@@ -87,10 +87,10 @@ def _identity(stage: str, args: Sequence[Any]) -> tuple[list[str], int | None]:
     """The content hashes a stage's computation depends on, and its seed, from the step's arguments."""
     if stage == "enumerate":
         (frame_ref,) = args
-        return _frame_inputs(frame_ref), None
+        return _segmentation_inputs(frame_ref), None
     if stage == "segment":
         frame_ref, enumerated = args
-        return [*_frame_inputs(frame_ref), enumerated.digest], None
+        return [*_segmentation_inputs(frame_ref), enumerated.digest], None
     if stage == "inpaint":
         frame_ref, segmentation, object_index, seed = args
         return [*_frame_inputs(frame_ref), segmentation.digest, f"object:{object_index}"], seed
@@ -274,11 +274,25 @@ def ingest_frame(store: ArtifactStore, frame: RGBDFrame, ingest: IngestConfig) -
     return FrameRef(depth=depth, raw_depth=raw_ref, ingest=provenance, **common)
 
 
-def load_frame(store: ArtifactStore, ref: FrameRef) -> RGBDFrame:
-    depth = _read(store, ref.depth, "array")
+def load_frame(store: ArtifactStore, ref: FrameRef, *, as_read: bool = False) -> RGBDFrame:
+    """The frame a stage works on: with the ingest filter's depth, or with the depth as read
+    (``as_read``; the same where no filter ran)."""
+    depth_ref = ref.raw_depth if as_read and ref.raw_depth is not None else ref.depth
+    depth = _read(store, depth_ref, "array")
     if depth.dtype != np.float32:
-        raise InputError(store.uri(ref.depth.key), f"stored depth must be float32, got {depth.dtype}")
+        raise InputError(store.uri(depth_ref.key), f"stored depth must be float32, got {depth.dtype}")
+    if depth_ref is not ref.depth:
+        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
     return RGBDFrame(ref.scene_id, _read(store, ref.rgb, "image"), depth, ref.intrinsics, source=ref.source)
+
+
+def _segmentation_inputs(ref: FrameRef) -> list[str]:
+    """What enumerate and segment depend on. They read the depth as read: the mixed pixels the
+    ingest filter removes lie exactly on the boundaries between surfaces, and to a segmenter
+    they are the depth jump that tells two touching objects apart; without them the two meet
+    across a gap with no edge. The stages that lift masks to points read the filtered depth."""
+    inputs = _frame_inputs(ref)
+    return inputs if ref.raw_depth is None else [*inputs, f"segmentation-depth:{ref.raw_depth.sha256}"]
 
 
 def _frame_inputs(ref: FrameRef) -> list[str]:
@@ -321,7 +335,7 @@ def enumerate_objects(
     """Stage 1: text prompts naming the objects in the frame."""
 
     def compute(digest: str, key: Callable[[str], str]) -> EnumerateResult:
-        prompts = backend(config).enumerate(load_frame(store, frame_ref))
+        prompts = backend(config).enumerate(load_frame(store, frame_ref, as_read=True))
         return EnumerateResult(digest=digest, prompts=tuple(prompts))
 
     return _run_cached(store, config, (frame_ref,), EnumerateResult, compute, budget)
@@ -338,7 +352,7 @@ def segment_objects(
     """Stage 2: one non-overlapping visible mask per object, and the table plane."""
 
     def compute(digest: str, key: Callable[[str], str]) -> SegmentResult:
-        segmentation = backend(config).segment(load_frame(store, frame_ref), list(enumerated.prompts))
+        segmentation = backend(config).segment(load_frame(store, frame_ref, as_read=True), list(enumerated.prompts))
         masks = []
         for index, segment in enumerate(segmentation.segments):
             ref = store.put_mask(key(f"mask_{index:03d}.png"), segment.mask)
