@@ -16,6 +16,7 @@ the same summary as JSON under ``runs/`` in the store.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
@@ -32,6 +33,7 @@ from pydantic import BaseModel, Field
 from flows.params import PipelineChoice, resolve_config
 from flows.storage import open_store
 from scenecomplete.datasets import open_dataset
+from scenecomplete.errors import ArtifactCorrupted
 from scenecomplete.model import SceneFailure, SceneManifest, SceneStatus
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.dataset import failure_line, failure_reason, run_scenes, store_recorder
@@ -165,7 +167,7 @@ def run_dataset(
     outcomes: dict[str, SceneOutcome] = {}
     pending = []
     changed: dict[str, list[str]] = {}
-    committed = _read_manifests(store, [] if force else wanted)
+    committed = _read_manifests(store, [] if force else wanted, logger)
     for scene_id in wanted:
         manifest = committed.get(scene_id)
         if is_up_to_date(manifest, config):
@@ -267,12 +269,30 @@ def bounded(
         yield scene_id, future, time.perf_counter() - submitted
 
 
-def _read_manifests(store: ArtifactStore, scene_ids: list[str]) -> dict[str, SceneManifest | None]:
-    """Committed manifests, read a few at a time (an object store answers each in tens of ms)."""
+def _read_manifests(
+    store: ArtifactStore, scene_ids: list[str], logger: logging.Logger | logging.LoggerAdapter
+) -> dict[str, SceneManifest | None]:
+    """Committed manifests, read a few at a time (an object store answers each in tens of ms).
+
+    An unreadable manifest counts as none, with a warning: that scene is reconstructed again
+    (its commit replaces the manifest) and the rest of the dataset goes on.
+    """
     if not scene_ids:
         return {}
+
+    def read(scene_id: str) -> SceneManifest | ArtifactCorrupted | None:
+        try:
+            return store.read_manifest(scene_id)
+        except ArtifactCorrupted as error:
+            return error
+
     with ThreadPoolExecutor(max_workers=8) as pool:
-        return dict(zip(scene_ids, pool.map(store.read_manifest, scene_ids)))
+        found = dict(zip(scene_ids, pool.map(read, scene_ids)))
+    for scene_id, value in found.items():
+        if isinstance(value, ArtifactCorrupted):
+            logger.warning("scene %s: %s; treating it as not reconstructed", scene_id, value)
+            found[scene_id] = None
+    return found  # type: ignore[return-value]
 
 
 def _outcome(

@@ -123,7 +123,7 @@ def committed_summary(
 ) -> DatasetSummary:
     """The committed state of the dataset's scenes, computing nothing (``reconstruct=False``)."""
     wanted = list(scene_ids) if scene_ids is not None else open_dataset(dataset_url, layout).scene_ids()
-    manifests = _read_manifests(store, wanted)
+    manifests = _read_manifests(store, wanted, get_run_logger())
     outcomes = [
         SceneOutcome(scene_id=s, status="missing", message="not reconstructed")
         if manifests.get(s) is None

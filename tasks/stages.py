@@ -52,12 +52,17 @@ def stage_tags(config: BackendConfig, environ: Mapping[str, str] | None = None) 
     return [gpu_tag(environ)] if config.uses_gpu() else []
 
 
-def step_cache_key(context: Any, parameters: dict[str, Any]) -> str:
-    """The artifact digest of the call, qualified by the store (results name that store's keys)."""
+def step_cache_key(context: Any, parameters: dict[str, Any]) -> str | None:
+    """The artifact digest of the call, qualified by the store (results name that store's keys);
+    None, so that Prefect's copy is not used, unless the store's own result checks out."""
     store = parameters["store"]
     config = parameters["config"]
     # The frame's budget decides whether a step may start, never what it computes.
     rest = [value for name, value in parameters.items() if name not in ("store", "config", "budget")]
+    # Prefect's copy names artifacts it cannot vouch for: a damaged or deleted mesh behind it
+    # would fail every rerun. Without a key the task runs the step, which recomputes the damage.
+    if not steps.is_stored(store, config, *rest):
+        return None
     store_tag = hashlib.sha256(store.url.encode()).hexdigest()[:12]
     return f"{config.stage}-{config.name}-{steps.step_digest(config, *rest)}-{store_tag}"
 

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
-from flows.dataset import reconstruct_dataset
+import logging
+import uuid
+
+from flows.dataset import _read_manifests, reconstruct_dataset
 from flows.scene import reconstruct_scene_flow
 from scenecomplete.model import SceneStatus
 from scenecomplete.pipeline.config import PipelineConfig
+from scenecomplete.pipeline.runner import reconstruct_frame
 from scenecomplete.storage import ArtifactStore
-from tests.pipeline.simple_backends import REGISTER_V2, SIMPLE
+from tests.pipeline.simple_backends import REGISTER_V2, SIMPLE, box_frame
 
 
 def _config(seeds: int = 2, **replace) -> PipelineConfig:
@@ -82,3 +86,19 @@ def test_dataset_flow_records_an_internal_error_as_the_cli_does(box_dataset, tmp
     assert (failure.stage, failure.seed, failure.error, failure.expected) == ("generate", 1, "ZeroDivisionError", False)
     assert outcome.failure == failure and outcome.record.endswith("/scenes/scene2/manifest.json")
     assert outcome.message.startswith("ZeroDivisionError: division by zero")
+
+
+def test_an_unreadable_manifest_costs_its_scene_a_rerun_not_the_dataset(caplog):
+    store = ArtifactStore(f"memory://manifests-{uuid.uuid4().hex}")
+    good = reconstruct_frame(box_frame("scene0"), _config(seeds=1), store)
+    reconstruct_frame(box_frame("scene1"), _config(seeds=1), store)
+    key = "scenes/scene1/manifest.json"
+    store.put_bytes(key, store.get_bytes(key)[:40])  # truncated, as by a full disk
+
+    logger = logging.getLogger("test.read_manifests")
+    with caplog.at_level(logging.WARNING, logger=logger.name):
+        found = _read_manifests(store, ["scene0", "scene1", "scene2"], logger)
+
+    assert found["scene0"] == good and found["scene1"] is None and found["scene2"] is None
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "scene scene1" in warnings[0] and "not a readable scene manifest" in warnings[0]

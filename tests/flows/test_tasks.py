@@ -9,6 +9,7 @@ from flows.dataset import reconstruct_dataset
 from flows.scene import reconstruct_scene_flow
 from scenecomplete.errors import InputError, StorageError, TransientError
 from scenecomplete.model import SceneStatus
+from scenecomplete.storage import ArtifactStore
 from tasks.retry import RETRY_DELAYS, is_transient, retry_delays
 from tasks.stages import gpu_tag, stage_tags
 from tests.flows.backends import (
@@ -18,6 +19,7 @@ from tests.flows.backends import (
     config,
     read_calls,
 )
+from tests.support.scenes import assert_consistent
 
 
 @pytest.fixture
@@ -83,3 +85,22 @@ def test_gpu_stages_are_tagged_and_metered_by_the_gpu_limit(box_dataset, tmp_pat
     finally:
         with get_client(sync_client=True) as client:
             client.delete_concurrency_limit_by_tag("gpu")
+
+
+def test_a_damaged_stored_step_is_recomputed_not_served_from_prefects_cache(box_dataset, tmp_path):
+    # Prefect keeps its own copy of each task's result under the step's cache key; serving that
+    # copy would skip the artifact store's check, and a damaged mesh would fail every rerun.
+    out = tmp_path / "out"
+    first = reconstruct_scene_flow(str(box_dataset), "scene1", f"file://{out}", config=config(seeds=1))
+    chosen = first.objects[0].hypotheses[0].mesh
+    mesh = out / chosen.key
+    data = bytearray(mesh.read_bytes())
+    data[-5] ^= 0xFF
+    mesh.write_bytes(bytes(data))
+
+    second = reconstruct_scene_flow(str(box_dataset), "scene1", f"file://{out}", config=config(seeds=1))
+    assert second.status is SceneStatus.COMPLETE
+    assert mesh.read_bytes() != bytes(data)  # rewritten by the recomputed step
+    calls = {t.stage: t.calls for t in second.timings}
+    assert calls["register"] == 1 and calls["generate"] == 0
+    assert_consistent(ArtifactStore(f"file://{out}"), "scene1")
