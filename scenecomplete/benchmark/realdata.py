@@ -524,7 +524,7 @@ def run_real_benchmark(
     out_dir = Path(out_dir)
     (out_dir / "scenes").mkdir(parents=True, exist_ok=True)
     pipeline = PipelineMethod(out_dir, profile, seeds, overrides, workers=workers)
-    reader = open_dataset(dataset_url, layout)
+    reader = open_dataset(dataset_url, layout, limits=pipeline.config.ingest.limits)
     scene_ids = reader.scene_ids()[: limit or None]
     records: list[dict[str, Any]] = []
     tiles: list[np.ndarray] = []

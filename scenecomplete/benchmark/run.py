@@ -219,7 +219,15 @@ def run_benchmark(
     if not generated and (appearance, camera) != ("flat", "oblique"):
         raise ConfigError(f"appearance and camera choose a generated set; {dataset_url} is given")
     dataset_url = dataset_url or str(ensure_default_set(split=split, appearance=appearance, camera=camera))
-    reader = open_dataset(dataset_url, layout)
+    # Frames are read under the pipeline's ingest limits, as `scenecomplete run` reads them, also
+    # when only baselines are scored (they read the same frames).
+    if pipeline is not None:
+        limits = pipeline.config.ingest.limits
+    else:
+        from scenecomplete.pipeline.config import load_pipeline_config
+
+        limits = load_pipeline_config(profile, seeds=seeds, overrides=overrides).ingest.limits
+    reader = open_dataset(dataset_url, layout, limits=limits)
     scene_ids = reader.scene_ids()[: limit or None]
     metrics = metrics or MetricsConfig()
     per_scene: list[dict[str, Any]] = []

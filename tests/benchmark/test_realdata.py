@@ -194,6 +194,17 @@ def test_a_failing_frame_is_recorded_and_the_rest_go_on(tmp_path):
     assert not json.loads((tmp_path / "out" / "scenes" / "a_good.json").read_text())["failed"]
 
 
+def test_the_pipelines_ingest_limits_bind_the_frames_read(tmp_path):
+    rng = np.random.default_rng(3)
+    root = tmp_path / "frames"
+    _write_frame(root / "a_good", render([RED_BOX], rng), n_objects=1)
+    pixels = int(np.prod(cv2.imread(str(root / "a_good" / "rgb.png")).shape[:2]))
+    summary = run_real_benchmark(tmp_path / "out", str(root), seeds=1, overrides={"ingest.limits.max_pixels": pixels - 1})
+    record = json.loads((tmp_path / "out" / "scenes" / "a_good.json").read_text())
+    assert record["failed"] and "ingest.limits.max_pixels" in record["error"]
+    assert summary["overall"]["failed"] == 1
+
+
 # ---------------------------------------------------------------------------- real frames
 
 

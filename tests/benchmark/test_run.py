@@ -76,3 +76,11 @@ def test_a_failing_scene_is_recorded_and_the_benchmark_goes_on(tiny_set, tmp_pat
     failed = json.loads((out / "scenes" / "test-000000-000000.json").read_text())
     assert failed["failed"] and failed["failure"]["stage"] == "read"
     assert "partial" in json.loads((out / "scenes" / "test-000001-000000.json").read_text())["methods"]
+
+
+def test_the_pipelines_ingest_limits_bind_the_frames_the_benchmark_reads(tiny_set, tmp_path):
+    # Baselines alone still read frames under `--set ingest.limits.*`, as `scenecomplete run` does.
+    summary = run_benchmark(tmp_path, dataset_url=str(tiny_set), methods=["partial"], previews=0,
+                            overrides={"ingest.limits.max_pixels": 320 * 240 - 1})
+    assert summary["scenes"] == 0 and list(summary["failed"]) == ["test-000000-000000"]
+    assert "ingest.limits.max_pixels" in summary["failed"]["test-000000-000000"]
