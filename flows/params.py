@@ -1,7 +1,7 @@
 """What a flow run is asked to do, as small pydantic models (deployment parameters).
 
 A deployment names its pipeline the way a user does on the command line — a profile, a YAML
-file, ``stage.field=value`` overrides — rather than as the resolved :class:`PipelineConfig`
+file, dotted overrides at any depth (``segment.duplicate_iou``, ``analysis.colour_merge``) — rather than as the resolved :class:`PipelineConfig`
 (whose backend configs are plugins the server knows nothing about). Flows accept either.
 """
 
@@ -24,7 +24,7 @@ class PipelineChoice(BaseModel):
     config_file: str | None = Field(default=None, description="YAML file of per-stage backends, read on the worker.")
     overrides: dict[str, Any] = Field(
         default_factory=dict,
-        description="'<stage>.<field>' (or '<stage>.backend', 'frame_budget_s', 'max_objects') to value, applied last.",
+        description="Dotted keys of the config tree ('segment.backend', 'analysis.colour_merge', 'seeds') to values, applied last.",
     )
 
     def build(self) -> PipelineConfig:

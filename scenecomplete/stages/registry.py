@@ -12,7 +12,7 @@ from functools import cache
 from importlib.metadata import entry_points
 from typing import Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, ValidationError
 
 from scenecomplete.errors import ConfigError
 
@@ -33,6 +33,10 @@ class BackendConfig(BaseModel):
     name: ClassVar[str]
     version: ClassVar[str]
     """Bump when the backend's output changes for the same inputs (code or weights)."""
+    shared: ClassVar[tuple[str, ...]] = ()
+    """Fields that are a section of the pipeline shared with other stages' backends (the
+    classical tabletop ``analysis``): the pipeline sets them from its one top-level section of
+    that name, so every stage that reads it reads the same value."""
 
     def build(self) -> Any:
         """Construct the backend object (load models here, once per process)."""
@@ -97,5 +101,8 @@ def load_backend_config(stage: str, spec: str | dict[str, Any] | BackendConfig) 
     config_class = backend_config_class(stage, name)
     try:
         return config_class(**fields)
-    except ValueError as error:
-        raise ConfigError(f"invalid {stage} backend config for {name!r}: {error}") from error
+    except ValidationError as error:
+        reasons = "; ".join(
+            f"{'.'.join(map(str, (stage, *e['loc'])))}: {str(e['msg']).removeprefix('Value error, ')}" for e in error.errors()
+        )
+        raise ConfigError(f"invalid {stage} backend config for {name!r}: {reasons}") from error

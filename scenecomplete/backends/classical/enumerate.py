@@ -25,10 +25,11 @@ class ClassicalEnumerateConfig(BackendConfig):
     stage: ClassVar[str] = "enumerate"
     name: ClassVar[str] = "classical"
     version: ClassVar[str] = "3"
+    shared: ClassVar[tuple[str, ...]] = ("analysis",)
 
     analysis: TabletopParams = Field(
         default_factory=TabletopParams,
-        description="Table plane and instance segmentation parameters (share them with the segmenter).",
+        description="Table plane and instance segmentation parameters: the pipeline's shared 'analysis' section.",
     )
 
     def build(self) -> ClassicalEnumerator:

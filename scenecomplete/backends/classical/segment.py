@@ -43,10 +43,11 @@ class ClassicalSegmentConfig(BackendConfig):
     stage: ClassVar[str] = "segment"
     name: ClassVar[str] = "classical"
     version: ClassVar[str] = "3"
+    shared: ClassVar[tuple[str, ...]] = ("analysis",)
 
     analysis: TabletopParams = Field(
         default_factory=TabletopParams,
-        description="Table plane and instance segmentation parameters (share them with the enumerator).",
+        description="Table plane and instance segmentation parameters: the pipeline's shared 'analysis' section.",
     )
     duplicate_iou: float = Field(
         default=0.5, gt=0, le=1, description="IoU above which a mask is a duplicate of a more confident one."
