@@ -13,7 +13,8 @@ Layout under the dataset root::
         mask/<im:06d>_<k:06d>.png    amodal silhouette of the k-th annotated object (optional)
         mask_visib/<im:06d>_<k:06d>.png   its visible part (optional)
 
-Scene ids are ``{split}-{scene:06d}-{im:06d}``. Inside the library depth and translations are
+Scene ids are ``{split}-{scene:06d}-{im:06d}``; a split folder whose name is not a valid id part
+gets one as an upstream folder does (``assign_scene_ids``), so an odd folder costs nothing. Inside the library depth and translations are
 metres; model files stay in millimetres and carry ``mesh_unit_scale = 0.001``.
 
 ``table_plane`` is this project's extension, not BOP's: ``[nx, ny, nz, d]`` with ``n . x + d = 0``
@@ -53,6 +54,7 @@ from scenecomplete.datasets.io import (
     read_rgb,
     write_bytes_atomic,
 )
+from scenecomplete.datasets.upstream import assign_scene_ids
 from scenecomplete.errors import InputError
 from scenecomplete.model import CameraIntrinsics, GroundTruth, GroundTruthObject, Pose, SceneSample
 from scenecomplete.validation import check_scene_id
@@ -142,7 +144,7 @@ class BopReader(DatasetReader):
         self.splits = None if splits is None else tuple(check_scene_id(s, join_url(self.url, s)) for s in splits)
         self.models_folder = check_scene_id(models_folder, join_url(self.url, models_folder))
         self._lock = threading.Lock()
-        self._discovered_splits: tuple[str, ...] | None = None
+        self._discovered_splits: dict[str, str] | None = None  # split id -> its folder's name
         self._model_files: set[str] | None = None
         self._models_info: dict[str, Any] | None = None
         self._json_cache: OrderedDict[str, Any] = OrderedDict()
@@ -161,23 +163,30 @@ class BopReader(DatasetReader):
 
     # ----------------------------------------------------------------- listing
     def split_names(self) -> tuple[str, ...]:
-        """The splits this reader reads: the requested ones, or every split-like folder."""
+        """The splits this reader reads, as they appear in scene ids: the requested ones, or
+        every split-like folder."""
         if self.splits is not None:
             return self.splits
+        return tuple(self._split_folders())
+
+    def _split_folders(self) -> dict[str, str]:
+        if self.splits is not None:
+            return {split: split for split in self.splits}
         with self._lock:
             if self._discovered_splits is None:
-                self._discovered_splits = tuple(
-                    check_scene_id(name, join_url(self.url, name))
+                names = [
+                    name
                     for name, is_dir in list_children(self.fs, self.root)
                     if is_dir and _looks_like_split(self.fs, f"{self.root}/{name}")
-                )
+                ]
+                self._discovered_splits = {split: name for name, split in assign_scene_ids(names).items()}
             return self._discovered_splits
 
     def scene_ids(self) -> list[str]:
         """Ids of every frame with an RGB image; lists folders, reads no file."""
         ids = []
-        for split in self.split_names():
-            split_path = f"{self.root}/{split}"
+        for split, folder in self._split_folders().items():
+            split_path = f"{self.root}/{folder}"
             if self.splits is not None and not self.fs.isdir(split_path):
                 raise InputError(join_url(self.url, split), "split folder does not exist")
             for scene, is_dir in list_children(self.fs, split_path):
@@ -200,10 +209,11 @@ class BopReader(DatasetReader):
         if len(parts) != 3 or not (_SIX_DIGITS.match(parts[1]) and _SIX_DIGITS.match(parts[2])):
             raise self._unknown(scene_id)
         split, scene, image = parts
-        if split not in self.split_names():
+        folder = self._split_folders().get(split)
+        if folder is None:
             raise self._unknown(scene_id)
-        scene_path = f"{self.root}/{split}/{scene}"
-        scene_url = join_url(self.url, split, scene)
+        scene_path = f"{self.root}/{folder}/{scene}"
+        scene_url = join_url(self.url, folder, scene)
         rgb_url = None
         for extension in _RGB_EXTENSIONS:
             if self.fs.exists(f"{scene_path}/rgb/{image}.{extension}"):

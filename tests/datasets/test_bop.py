@@ -308,6 +308,21 @@ class TestReaderExceptions:
         with pytest.raises(InputError, match="no scene"):
             BopReader(str(bop_root), splits="train_pbr").read(FRAME_ID)
 
+    def test_oddly_named_split_folders_get_ids_and_cost_no_other_split(self, bop_root):
+        import shutil
+
+        for odd in ("test (copy)", "日本語"):
+            shutil.copytree(bop_root / "test", bop_root / odd)
+        reader = BopReader(str(bop_root))
+        ids = reader.scene_ids()
+        assert {"test-000002-000003", "train_pbr-000000-000000", "test_copy-000002-000003"} <= set(ids)
+        [digest] = {i.rsplit("-", 2)[0] for i in ids} - {"test", "train_pbr", "test_copy"}
+        assert digest.startswith("scene-")
+        for split in ("test_copy", digest):
+            sample = reader.read(f"{split}-000002-000003")
+            assert sample.frame.depth.tolist() == reader.read(FRAME_ID).frame.depth.tolist()
+        assert reader.read(f"{digest}-000002-000003").frame.source.endswith("日本語/000002/rgb/000003.png")
+
     def test_requested_split_that_is_missing(self, bop_root):
         with pytest.raises(InputError, match="split folder does not exist") as caught:
             BopReader(str(bop_root), splits=["test", "val"]).scene_ids()
