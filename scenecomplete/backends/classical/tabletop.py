@@ -393,6 +393,7 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
     labels = _merge_regions(
         labels,
         depth=depth,
+        height=height,
         jump=jump,
         concave=concave,
         rgb=rgb_blur,
@@ -992,6 +993,7 @@ def _merge_regions(
     labels: np.ndarray,
     *,
     depth: np.ndarray,
+    height: np.ndarray | None,
     jump: np.ndarray,
     concave: np.ndarray,
     rgb: np.ndarray,
@@ -1017,6 +1019,12 @@ def _merge_regions(
     )
     # Concave pixels inside each region: the inner surface of a bowl or a cup curves away.
     concave_sum = np.bincount(flat, weights=concave.ravel().astype(np.float64), minlength=count + 1)
+    # How high each region reaches above the table (95th percentile: noise), for the rims.
+    top = np.full(count + 1, np.nan)
+    if height is not None:
+        for label, box in enumerate(ndimage.find_objects(labels), start=1):
+            if box is not None:
+                top[label] = np.percentile(height[box][labels[box] == label], 95)
 
     # Boundary statistics per adjacent pair: pixel pairs, of which on a jump, of which concave;
     # and each region's whole outline (pairs with any other label, the background included).
@@ -1097,6 +1105,14 @@ def _merge_regions(
         parts = min(solidity(area[a], hulls[a]), solidity(area[b], hulls[b]))
         return union >= params.convex_merge_solidity and union >= parts - params.solidity_tolerance
 
+    def level_rims(a: int, b: int) -> bool:
+        """Whether two regions reach the same height, as a container's far rim, seen over its
+        near one, does (within 2 cm or a fifth of it); an object standing behind another
+        has a top of its own. True without a table to measure from."""
+        if np.isnan(top[a]) or np.isnan(top[b]):
+            return True
+        return abs(top[a] - top[b]) <= max(0.02, 0.2 * max(top[a], top[b]))
+
     def priority(a: int, b: int) -> float | None:
         """Merge priority of two current regions (lower first), None if they must stay apart."""
         total, jumped, geometric, a_front, b_front = adjacency[a][b]
@@ -1125,10 +1141,13 @@ def _merge_regions(
             and distance < params.seen_into_colour_merge
             and concave_sum[behind] >= params.seen_into_concavity * area[behind]
             and union_solidity(a, b) >= params.seen_into_solidity
+            and (jump_fraction < 0.5 or level_rims(a, b))
         ):
             # Seen into: the inside of a bowl or a cup lies behind its front wall, across the
             # rim, is of its colour and curves away (concave); together the two make one convex
-            # silhouette. An object standing behind another is convex.
+            # silhouette. An object standing behind another is convex, and where the rim is a
+            # depth jump, a container's far rim is as high as its near one, while an object
+            # behind has a top of its own.
             return params.colour_merge + distance
         if not cut and completes(a, b):
             # Print, labels and the faces of one box differ in colour but join without a step
@@ -1169,6 +1188,7 @@ def _merge_regions(
         area[a] += area[b]
         rgb_sum[a] += rgb_sum[b]
         concave_sum[a] += concave_sum[b]
+        top[a] = np.fmax(top[a], top[b])
         perimeter[a] += perimeter[b] - 2 * adjacency[a][b][0]
         version[a] += 1
         for c, stats in adjacency.pop(b).items():
@@ -1318,6 +1338,7 @@ def _drop_weak_regions(
         coloured = np.bincount(labels.ravel(), weights=unlike_table.ravel().astype(np.float64), minlength=count + 1)
         flat_object = (coloured >= 0.6 * area) & (area >= 2 * min_pixels)
         over = np.bincount(labels.ravel(), weights=within_table.ravel().astype(np.float64), minlength=count + 1)
+        beyond = keep & tall & (over < params.min_over_table * area)
         keep &= (tall | flat_object) & (over >= params.min_over_table * area)
         # Cut by the image's edge, a region is often what lies around the workspace: the
         # benches around a mat, a shelf or wall behind the table, a robot's gripper.
@@ -1325,15 +1346,47 @@ def _drop_weak_regions(
         for label in np.nonzero(keep & at_edge)[0]:
             standing = height[(labels == label) & (height > params.min_height)]
             top = np.percentile(standing, 95) if standing.size else 0.0
-            if (
-                top < 2 * params.min_object_height  # flat: the table's own texture, a bench
-                or top > 0.9 * params.max_height  # goes on above the workspace: a wall, a person
+            if top < 2 * params.min_object_height:  # flat: the table's own texture, a bench
+                keep[label] = False
+            elif (
+                top > 0.9 * params.max_height  # goes on above the workspace: a wall, a person
                 or over[label] < 0.9 * area[label]  # partly beyond the table's extent
             ):
                 keep[label] = False
+                beyond[label] = True
+        # What the things around the workspace reach over the table (a gripper's fingers over
+        # the mat, a shelf's front) is cut from them by their own print or a crease, and stands
+        # over the table; it is theirs where the two surfaces meet without a step.
+        keep &= ~_touching(labels, height, beyond, keep)
     relabel = np.zeros(count + 1, np.int32)
     relabel[keep] = np.arange(1, keep.sum() + 1, dtype=np.int32)
     return relabel[labels]
+
+
+def _touching(labels: np.ndarray, height: np.ndarray, sources: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """``(K+1,)`` bool: the ``candidates`` regions that meet a ``sources`` region (both
+    ``(K+1,)`` bool over the labels of ``(H, W)`` ``labels``) along a boundary of which at least
+    a third, and 5 pixel pairs, joins the two at the same ``height`` (``(H, W)``, metres; within
+    1 cm): one surface continuing, not one object in front of another."""
+    count = len(sources) - 1
+    touching = np.zeros(count + 1, bool)
+    if not sources.any() or not candidates.any():
+        return touching
+    shared = np.zeros((count + 1, count + 1))
+    level = np.zeros((count + 1, count + 1))
+    for first, second in ((np.s_[:, :-1], np.s_[:, 1:]), (np.s_[:-1, :], np.s_[1:, :])):
+        la, lb = labels[first], labels[second]
+        across = (la != lb) & (la > 0) & (lb > 0)
+        a, b = la[across], lb[across]
+        same = np.abs(height[first][across] - height[second][across]) < 0.01
+        np.add.at(shared, (a, b), 1.0)
+        np.add.at(level, (a, b), same.astype(np.float64))
+    shared += shared.T
+    level += level.T
+    meets = (level >= 5) & (level >= shared / 3.0)
+    touching = candidates & meets[:, sources].any(axis=1)
+    touching[0] = False
+    return touching
 
 
 # ------------------------------------------------------------------------------- completion
