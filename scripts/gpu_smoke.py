@@ -322,14 +322,14 @@ def smoke_scene(tiny: bool) -> SmokeScene:
     """Render the scene at 640x480 (a D435's colour camera) or 128x96 for ``--tiny``."""
     import trimesh
 
-    from scenecomplete.backends.foundation.image_to_3d import look_at
+    from scenecomplete.geometry.transforms import look_at, rigid_inverse
     from scenecomplete.geometry.render import render_meshes
     from scenecomplete.model import CameraIntrinsics, RGBDFrame
 
     width, height = (128, 96) if tiny else (640, 480)
     focal = 615.0 * width / 640
     camera = CameraIntrinsics(fx=focal, fy=focal, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height)
-    camera_from_world = look_at([0.0, -0.45, 0.45], [0.0, 0.0, 0.04], [0.0, 0.0, 1.0])
+    camera_from_world = rigid_inverse(look_at([0.0, -0.45, 0.45], [0.0, 0.0, 0.04]))
     table = trimesh.creation.box((1.5, 1.5, 0.02))
     table.visual.face_colors = (170, 150, 120, 255)
     red = trimesh.creation.box((0.08, 0.06, 0.12))

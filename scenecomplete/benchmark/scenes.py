@@ -100,6 +100,7 @@ from scenecomplete.benchmark.ycb import (
     ycb_stable_poses,
 )
 from scenecomplete.errors import ConfigError
+from scenecomplete.geometry.transforms import look_at, rigid_inverse, rotation_about, rotation_angle, transform_points, yaw
 from scenecomplete.model import (
     CameraIntrinsics,
     GroundTruth,
@@ -325,7 +326,7 @@ class GeneratedScene:
 
     @property
     def world_to_camera(self) -> np.ndarray:
-        return _rigid_inverse(self.camera_to_world)
+        return rigid_inverse(self.camera_to_world)
 
     def to_sample(self) -> SceneSample:
         """The scene as a dataset reader would yield it: the noisy frame and its ground truth."""
@@ -391,36 +392,6 @@ class GeneratedScene:
 
 # --------------------------------------------------------------------------------------------
 # Small geometry helpers
-
-
-def _rigid_inverse(transform: np.ndarray) -> np.ndarray:
-    inverse = np.eye(4)
-    inverse[:3, :3] = transform[:3, :3].T
-    inverse[:3, 3] = -transform[:3, :3].T @ transform[:3, 3]
-    return inverse
-
-
-def _apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return points @ transform[:3, :3].T + transform[:3, 3]
-
-
-def _rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    axis = axis / np.linalg.norm(axis)
-    x, y, z = axis
-    skew = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return np.eye(3) + math.sin(angle_rad) * skew + (1.0 - math.cos(angle_rad)) * (skew @ skew)
-
-
-def _rotation_angle(a: np.ndarray, b: np.ndarray) -> float:
-    """Angle in radians of the rotation taking ``b`` to ``a``."""
-    cosine = (np.trace(a @ b.T) - 1.0) / 2.0
-    return math.acos(float(np.clip(cosine, -1.0, 1.0)))
-
-
-def _yaw(angle_rad: float) -> np.ndarray:
-    transform = np.eye(4)
-    transform[:3, :3] = _rotation_about(np.array([0.0, 0.0, 1.0]), angle_rad)
-    return transform
 
 
 def _support_extent(points_xy: np.ndarray, direction: np.ndarray) -> float:
@@ -571,7 +542,7 @@ class _Placed:
     level: int
 
     def __post_init__(self) -> None:
-        self.probes_world = _apply(self.transform, self.body.probes)
+        self.probes_world = transform_points(self.transform, self.body.probes)
         normals_z = self.body.probe_normals @ self.transform[2, :3]
         upward = normals_z > -_FACING_SLACK
         self.upward_probes = self.probes_world[upward]
@@ -580,7 +551,7 @@ class _Placed:
         self.upward_probes_coarse = self.probes_world[upward & coarse]
         self.lower = self.probes_world.min(axis=0)
         self.upper = self.probes_world.max(axis=0)
-        self.center_mass = _apply(self.transform, self.body.center_mass[None, :])[0]
+        self.center_mass = transform_points(self.transform, self.body.center_mass[None, :])[0]
 
 
 class _Placer:
@@ -596,7 +567,7 @@ class _Placer:
 
         scene = o3d.t.geometry.RaycastingScene()
         for item in self.placed:
-            vertices = _apply(item.transform, np.asarray(item.body.mesh.vertices)).astype(np.float32)
+            vertices = transform_points(item.transform, np.asarray(item.body.mesh.vertices)).astype(np.float32)
             scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(np.asarray(item.body.mesh.faces, np.uint32)))
         self._scene = scene
 
@@ -638,7 +609,7 @@ class _Placer:
         transform = transform.copy()
         index = body.coarse if coarse else slice(None)
         normals_z = body.probe_normals[index] @ transform[2, :3]
-        probes = _apply(transform, body.probes[index][normals_z < _FACING_SLACK])
+        probes = transform_points(transform, body.probes[index][normals_z < _FACING_SLACK])
         lower_xy, upper_xy = probes[:, :2].min(axis=0), probes[:, :2].max(axis=0)
         below, below_owner = self._nearby_placed_probes(lower_xy, upper_xy, pad=0.002, upward_only=True, coarse=coarse)
         top = float(below[:, 2].max()) if len(below) else 0.0
@@ -656,8 +627,8 @@ class _Placer:
             t_down = down["t_hit"].numpy().astype(np.float64)
             down_ids = down["geometry_ids"].numpy().astype(np.int64)
             # Rays up from the placed probes, in the body's frame (rotations keep ray lengths).
-            inverse = _rigid_inverse(transform)
-            origins = _apply(inverse, below)
+            inverse = rigid_inverse(transform)
+            origins = transform_points(inverse, below)
             direction = inverse[:3, :3] @ np.array([0.0, 0.0, 1.0])
             rays_up = np.concatenate([origins, np.tile(direction, (len(origins), 1))], axis=1)
             t_up = body.local_scene.cast_rays(o3d.core.Tensor(rays_up.astype(np.float32)))["t_hit"].numpy()
@@ -683,7 +654,7 @@ class _Placer:
 
     def penetration_depth(self, body: _Body, transform: np.ndarray) -> float:
         """Deepest probe point of ``body`` inside a placed object, or of theirs inside it (metres)."""
-        probes = _apply(transform, body.probes)
+        probes = transform_points(transform, body.probes)
         depth = max(0.0, -float(probes[:, 2].min()))
         if self._scene is None:
             return depth
@@ -695,7 +666,7 @@ class _Placer:
             return depth
         placed_lower, placed_upper = placed_near.min(axis=0) - 0.002, placed_near.max(axis=0) + 0.002
         ours = probes[np.all((probes >= placed_lower) & (probes <= placed_upper), axis=1)]
-        theirs = _apply(_rigid_inverse(transform), placed_near)
+        theirs = transform_points(rigid_inverse(transform), placed_near)
         return max(depth, _inside_depth(self._scene, ours), _inside_depth(body.local_scene, theirs))
 
     def settle(self, body: _Body, transform: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]] | None:
@@ -711,7 +682,7 @@ class _Placer:
         coarse = True
         for _ in range(config.max_settle_steps):
             transform, contacts, owners = self.drop(body, transform, coarse=coarse)
-            com = _apply(transform, body.center_mass[None, :])[0]
+            com = transform_points(transform, body.center_mass[None, :])[0]
             # Hopeless cases end early: resting on a top-level object breaks the stacking
             # limit, and a body that has rolled out of the clutter is rejected anyway.
             if any(o != TABLE_ID and self.placed[o].level >= config.max_stack_levels for o in set(owners.tolist())):
@@ -734,12 +705,12 @@ class _Placer:
             pivot = np.array([pivot_xy[0], pivot_xy[1], contacts[nearest, 2]])
             # Tipping about the horizontal axis z x direction lowers the centre of mass.
             axis = np.cross([0.0, 0.0, 1.0], [direction[0], direction[1], 0.0])
-            rotation = _rotation_about(axis, step)
+            rotation = rotation_about(axis, step)
             tipped = np.eye(4)
             tipped[:3, :3] = rotation @ transform[:3, :3]
             tipped[:3, 3] = rotation @ (transform[:3, 3] - pivot) + pivot
             transform = tipped
-            if _rotation_angle(transform[:3, :3], start_rotation) > math.radians(config.max_tilt_deg):
+            if rotation_angle(transform[:3, :3], start_rotation) > math.radians(config.max_tilt_deg):
                 return None
         return None
 
@@ -752,8 +723,8 @@ class _Placer:
         level = 1 + max(0 if s == TABLE_ID else self.placed[s].level for s in supported_by)
         if level > config.max_stack_levels:
             return None
-        probes = _apply(transform, body.probes)
-        com = _apply(transform, body.center_mass[None, :])[0]
+        probes = transform_points(transform, body.probes)
+        com = transform_points(transform, body.center_mass[None, :])[0]
         half_table = np.asarray(config.table_size_m) / 2.0 - 0.02
         if np.any(np.abs(probes[:, :2]) > half_table):
             return None
@@ -777,8 +748,8 @@ class _Placer:
         config = self.config
         stable = ycb_stable_poses(body.name)
         pose_index = int(rng.choice(len(stable.probabilities), p=stable.probabilities))
-        yaw = rng.uniform(0.0, 2.0 * math.pi)
-        oriented = _yaw(yaw) @ stable.transforms[pose_index]
+        heading = rng.uniform(0.0, 2.0 * math.pi)
+        oriented = yaw(heading) @ stable.transforms[pose_index]
         mode = rng.random()
         # Only objects standing on the table can carry another (SceneConfig.max_stack_levels).
         bases = [p for p in self.placed if p.level < config.max_stack_levels] or self.placed
@@ -792,7 +763,7 @@ class _Placer:
             else:
                 angle = rng.uniform(0.0, 2.0 * math.pi)
                 direction = np.array([math.cos(angle), math.sin(angle)])
-                ours = _apply(oriented, body.probes)[:, :2]  # centre of mass above the origin
+                ours = transform_points(oriented, body.probes)[:, :2]  # centre of mass above the origin
                 theirs = other.probes_world[:, :2] - other_com[:2]
                 touching = _support_extent(theirs, direction) + _support_extent(ours, -direction)
                 if mode < config.on_top_probability + config.overlap_probability:
@@ -879,34 +850,13 @@ def place_objects(
 # Camera
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
-    """``(4, 4)`` camera-to-world pose of an OpenCV camera at ``eye`` looking at ``target``.
-
-    World ``+z`` is up; with no roll the image's ``y`` axis points down the world's vertical.
-    """
-    forward = np.asarray(target, dtype=np.float64) - np.asarray(eye, dtype=np.float64)
-    forward /= np.linalg.norm(forward)
-    up = np.array([0.0, 0.0, 1.0])
-    right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9:  # looking straight down: any horizontal right works
-        right = np.array([1.0, 0.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rotation = np.column_stack([right, down, forward])
-    rotation = rotation @ _rotation_about(np.array([0.0, 0.0, 1.0]), roll_rad)
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = eye
-    return pose
-
-
 def camera_on_sphere(target: np.ndarray, elevation_deg: float, azimuth_deg: float, distance_m: float, roll_deg: float = 0.0) -> np.ndarray:
     """Camera-to-world pose at the given elevation, azimuth and distance from ``target``."""
     elevation, azimuth = math.radians(elevation_deg), math.radians(azimuth_deg)
     offset = distance_m * np.array(
         [math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)]
     )
-    return look_at(np.asarray(target) + offset, target, math.radians(roll_deg))
+    return look_at(np.asarray(target) + offset, target, roll_rad=math.radians(roll_deg))
 
 
 def table_plane_in_camera(camera_to_world: np.ndarray) -> np.ndarray:
@@ -955,7 +905,7 @@ def _edge_table_pose(
     direction = np.array([math.cos(away), math.sin(away)])
     reach = float(np.max((vertices_world[:, :2] - target[:2]) @ direction))
     edge = reach + float(rng.uniform(*config.table_edge_margin_m))
-    pose = _yaw(away)
+    pose = yaw(away)
     pose[:2, 3] = target[:2] + direction * (edge - config.table_size_m[0] / 2.0)
     return pose
 
@@ -1123,7 +1073,7 @@ def generate_scene(
         rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
     timings["noise"] = time.perf_counter() - started
 
-    world_to_camera = _rigid_inverse(camera_to_world)
+    world_to_camera = rigid_inverse(camera_to_world)
     objects = tuple(
         SceneObject(
             name=name,
@@ -1236,7 +1186,6 @@ __all__ = [
     "camera_on_sphere",
     "d435_colour_intrinsics",
     "generate_scene",
-    "look_at",
     "place_objects",
     "table_plane_in_camera",
     "write_benchmark_set",

@@ -47,6 +47,7 @@ from scipy.spatial import cKDTree
 
 from scenecomplete.errors import SceneCompleteError
 from scenecomplete.geometry.render import MeshRaycaster
+from scenecomplete.geometry.transforms import rotation_about_point
 from scenecomplete.model import CameraIntrinsics, Pose
 from scenecomplete.stages.contracts import GenerationInput, Registration
 from scenecomplete.stages.registry import BackendConfig
@@ -331,11 +332,11 @@ def _starts(
         up = np.asarray(table_plane[:3], dtype=np.float64)
         up = up / np.linalg.norm(up)
         for k in range(1, config.table_turns):
-            turn = _rotation_about(up, 2 * np.pi * k / config.table_turns, centre_camera)
+            turn = rotation_about_point(up, 2 * np.pi * k / config.table_turns, centre_camera)
             starts.append((f"turn{k}", turn @ initial))
     if config.principal_flips:
         for k, axis in enumerate(axes.T):
-            starts.append((f"flip{k}", initial @ _rotation_about(axis, np.pi, centre)))
+            starts.append((f"flip{k}", initial @ rotation_about_point(axis, np.pi, centre)))
     return starts
 
 
@@ -371,17 +372,6 @@ def _principal_frame(mesh) -> tuple[np.ndarray, np.ndarray]:
     if np.linalg.det(axes) < 0:
         axes[:, 0] *= -1
     return centre, axes
-
-
-def _rotation_about(axis: np.ndarray, angle: float, pivot: np.ndarray) -> np.ndarray:
-    """``(4, 4)`` rotation by ``angle`` radians about ``axis`` through ``pivot``."""
-    axis = axis / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    rotation = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
-    transform = np.eye(4)
-    transform[:3, :3] = rotation
-    transform[:3, 3] = pivot - rotation @ pivot
-    return transform
 
 
 # ---------------------------------------------------------------------------- refinement

@@ -77,6 +77,7 @@ from scenecomplete.geometry.repair import (
     manifold_union,
     outward,
 )
+from scenecomplete.geometry.transforms import look_at, rigid_inverse
 from scenecomplete.model import CameraIntrinsics, Pose
 from scenecomplete.stages.contracts import AmodalView, GeneratedShape, GenerationInput
 from scenecomplete.stages.shared import bounding_box
@@ -127,26 +128,6 @@ def object_image(amodal: AmodalView, size: int, foreground_ratio: float = 0.85) 
 # ---------------------------------------------------------------------------- default views
 
 
-def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """``(4, 4)`` camera-from-world transform of an OpenCV camera (x right, y down, z forward)
-    at ``position`` looking at ``target``, with ``up`` pointing up in the image."""
-    position, target, up = (np.asarray(v, dtype=np.float64) for v in (position, target, up))
-    forward = target - position
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9:
-        raise ValueError("the viewing direction is parallel to the up vector")
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    world_from_camera = np.eye(4)
-    world_from_camera[:3, :3] = np.stack([right, down, forward], axis=1)
-    world_from_camera[:3, 3] = position
-    camera_from_world = np.eye(4)
-    camera_from_world[:3, :3] = world_from_camera[:3, :3].T
-    camera_from_world[:3, 3] = -world_from_camera[:3, :3].T @ position
-    return camera_from_world
-
-
 def pinhole_from_fov(fov_deg: float, size: int) -> CameraIntrinsics:
     """A square pinhole camera of ``size`` pixels with a ``fov_deg`` field of view, centred."""
     focal = 0.5 * size / np.tan(np.deg2rad(fov_deg) / 2)
@@ -157,14 +138,14 @@ def instantmesh_view(elevation_deg: float, azimuth_deg: float, distance: float) 
     """Camera-from-mesh of InstantMesh's orbit camera (z up, azimuth 0 on +x, towards +y)."""
     e, a = np.deg2rad(elevation_deg), np.deg2rad(azimuth_deg)
     position = distance * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
-    return look_at(position, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    return rigid_inverse(look_at(position, np.zeros(3), np.array([0.0, 0.0, 1.0])))
 
 
 def hunyuan3d_view(elevation_deg: float, azimuth_deg: float, distance: float) -> np.ndarray:
     """Camera-from-mesh of a Hunyuan3D-2 view (y up, azimuth 0 on +z, the front)."""
     e, a = np.deg2rad(elevation_deg), np.deg2rad(azimuth_deg)
     position = distance * np.array([np.cos(e) * np.sin(a), np.sin(e), np.cos(e) * np.cos(a)])
-    return look_at(position, np.zeros(3), np.array([0.0, 1.0, 0.0]))
+    return rigid_inverse(look_at(position, np.zeros(3), np.array([0.0, 1.0, 0.0])))
 
 
 # ---------------------------------------------------------------------------- closing

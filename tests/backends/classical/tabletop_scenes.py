@@ -17,6 +17,7 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
+from scenecomplete.geometry.transforms import look_at
 from scenecomplete.model import CameraIntrinsics, RGBDFrame
 
 CAMERA = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
@@ -68,18 +69,6 @@ class SyntheticScene:
     masks: np.ndarray  # (K, H, W) bool visible masks, in object order
     table_plane: np.ndarray | None  # (4,) camera frame, normal up
     objects: list[Primitive] = field(default_factory=list)
-
-
-def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """4x4 camera-to-world transform of an OpenCV camera at ``eye`` looking at ``target``."""
-    forward = (target - eye) / np.linalg.norm(target - eye)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([right, down, forward], axis=1)
-    pose[:3, 3] = eye
-    return pose
 
 
 def render(

@@ -13,6 +13,7 @@ from scenecomplete.backends.classical.scale import (
 )
 from scenecomplete.geometry.camera import backproject
 from scenecomplete.geometry.render import render_mesh, render_meshes
+from scenecomplete.geometry.transforms import look_at
 from scenecomplete.model import CameraIntrinsics, Pose, RGBDFrame
 from scenecomplete.stages.contracts import (
     AmodalView,
@@ -25,17 +26,6 @@ from scenecomplete.stages.registry import load_backend_config
 CAMERA = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
 # A generator's own default camera: another resolution and focal length than the sensor's.
 GENERATOR_CAMERA = CameraIntrinsics(fx=350.0, fy=350.0, cx=159.5, cy=159.5, width=320, height=320)
-
-
-def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """World-from-camera transform of an OpenCV camera at ``eye`` looking at ``target`` (z up)."""
-    forward = (target - eye) / np.linalg.norm(target - eye)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([right, np.cross(forward, right), forward], axis=1)
-    pose[:3, 3] = eye
-    return pose
 
 
 def on_table(mesh: trimesh.Trimesh, x: float, y: float) -> trimesh.Trimesh:

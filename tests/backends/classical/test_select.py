@@ -16,6 +16,7 @@ from scenecomplete.backends.classical.select import (
     select_scene,
 )
 from scenecomplete.geometry.render import render_meshes
+from scenecomplete.geometry.transforms import look_at
 from scenecomplete.model import CameraIntrinsics, Pose, RGBDFrame
 from scenecomplete.stages.contracts import Candidate, Registration, SceneContext
 from scenecomplete.stages.registry import load_backend_config
@@ -25,18 +26,6 @@ REGISTRATION = Registration(pose=Pose.identity(), fitness=1.0, rmse=0.001)
 
 EVIDENCE_ONLY = ClassicalSelectConfig(hypothesis_prior=(0.0,))
 """The evidence terms alone, without the default preference for seed 0."""
-
-
-def look_at(eye, target) -> np.ndarray:
-    """World-from-camera transform of an OpenCV camera at ``eye`` looking at ``target`` (z up)."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    forward = (target - eye) / np.linalg.norm(target - eye)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([right, np.cross(forward, right), forward], axis=1)
-    pose[:3, 3] = eye
-    return pose
 
 
 LOOKING_DOWN = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.6], [0.0, 0.0, 0.0, 1.0]])

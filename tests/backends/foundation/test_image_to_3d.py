@@ -18,7 +18,6 @@ from scenecomplete.backends.foundation.image_to_3d import (
     InstantMeshGenerator,
     hunyuan3d_view,
     instantmesh_view,
-    look_at,
     make_watertight,
     object_image,
     pinhole_from_fov,
@@ -97,15 +96,6 @@ class TestObjectImage:
 
 
 class TestViews:
-    def test_look_at_front(self):
-        pose = look_at([0, 0, 3], [0, 0, 0], [0, 1, 0])
-        assert np.allclose(pose[:3, :3], np.diag([1, -1, -1]))
-        assert np.allclose(pose[:3, 3], [0, 0, 3])
-
-    def test_look_at_rejects_parallel_up(self):
-        with pytest.raises(ValueError, match="parallel"):
-            look_at([0, 0, 3], [0, 0, 0], [0, 0, 1])
-
     def test_pinhole_from_fov(self):
         k = pinhole_from_fov(30.0, 320)
         assert k.fx == pytest.approx(160 / np.tan(np.deg2rad(15))) and (k.cx, k.width) == (159.5, 320)
