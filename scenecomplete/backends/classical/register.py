@@ -2,7 +2,7 @@
 
 The partial cloud only covers the side of the object the camera saw. So a pose is judged by how
 well the observed points lie on the mesh surface **visible from the camera under that pose**
-(ray-cast from the camera), and the final refinement aligns the points to that visible side
+(ray-cast from the camera; :mod:`scenecomplete.stages.pose_scoring`), and the final refinement aligns the points to that visible side
 only: the unseen back of the mesh can neither pull the fit nor explain observed points.
 
 Pipeline (per hypothesis):
@@ -36,27 +36,28 @@ box or an L-block), which is why the principal orientations come first in the wi
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
 from typing import ClassVar
 
-import cv2
 import numpy as np
 import open3d as o3d
 from pydantic import Field
 from scipy.spatial import cKDTree
 
-from scenecomplete.errors import SceneCompleteError
 from scenecomplete.geometry.render import MeshRaycaster
 from scenecomplete.geometry.transforms import rotation_about_point
 from scenecomplete.model import CameraIntrinsics, Pose
 from scenecomplete.stages.contracts import GenerationInput, Registration
+from scenecomplete.stages.pose_scoring import (
+    PoseJudge,
+    PoseScoring,
+    ScoredPose,
+    conservative_depth,
+    prepare_observed,
+    visible_side,
+)
 from scenecomplete.stages.registry import BackendConfig
 
 _reg = o3d.pipelines.registration
-
-
-class RegistrationError(SceneCompleteError, RuntimeError):
-    """The partial cloud is too small or degenerate to register a mesh against."""
 
 
 class ClassicalRegisterConfig(BackendConfig):
@@ -173,15 +174,9 @@ class ClassicalRegisterConfig(BackendConfig):
     def build(self) -> ClassicalRegistrar:
         return ClassicalRegistrar(self)
 
-
-@dataclass(frozen=True)
-class _Scored:
-    camera_from_mesh: np.ndarray
-    fitness: float
-    rmse: float
-    start: str
-    free_space: float = 0.0  # share of the visible surface lying where the camera saw empty space
-    merit: float = 0.0  # fitness less the free-space penalty: what candidates are ranked by
+    def scoring(self) -> PoseScoring:
+        """The pose score's parameters among these fields."""
+        return PoseScoring.of(self)
 
 
 class ClassicalRegistrar:
@@ -226,11 +221,11 @@ def register_mesh(
             visible surface lies where the camera saw empty space loses merit: the partial cloud
             alone cannot tell apart poses that differ only in the unseen part.
     """
-    observed = _prepare_points(points, config)
+    observed = prepare_observed(points, config.scoring())
     raycaster = MeshRaycaster(mesh)
     initial = np.asarray(initial, dtype=np.float64)
-    seen_depth = None if depth is None else _conservative_depth(np.asarray(depth), intrinsics)
-    judge = _Judge(observed, raycaster, intrinsics, config, seen_depth)
+    seen_depth = None if depth is None else conservative_depth(np.asarray(depth), intrinsics)
+    judge = PoseJudge(observed, raycaster, intrinsics, config.scoring(), seen_depth)
 
     kept_as_is = judge.score(initial, "initial (unrefined)")
     coarse, fine = config.icp_distances[:1], config.icp_distances[1:]
@@ -254,7 +249,7 @@ def register_mesh(
     # The coarse stage only has to find the basin: a sparser cloud does that as well, faster.
     sparse = observed[:: max(1, int(np.ceil(len(observed) / config.coarse_points)))]
 
-    def search(starts: list[tuple[str, np.ndarray]], keep_first: bool) -> list[_Scored]:
+    def search(starts: list[tuple[str, np.ndarray]], keep_first: bool) -> list[ScoredPose]:
         """Coarse stage for every start, fine stages for the most promising few."""
         rough = [
             judge.score(_refine(sparse, raycaster, whole_surface, pose, intrinsics, coarse, config), name)
@@ -297,25 +292,6 @@ def register_mesh(
     return Registration(
         pose=Pose.from_matrix(_orthonormalise(best.camera_from_mesh)), fitness=best.fitness, rmse=best.rmse
     )
-
-
-def score_pose(
-    points: np.ndarray,
-    mesh,
-    camera_from_mesh: np.ndarray,
-    intrinsics: CameraIntrinsics,
-    config: ClassicalRegisterConfig,
-) -> tuple[float, float]:
-    """``(fitness, rmse)`` of a pose, as :func:`register_mesh` judges its candidates.
-
-    Fitness is the share of the (voxel-downsampled) observed points within ``inlier_distance``
-    of the part of the mesh surface the camera sees under the pose; RMSE (metres) is over
-    those inliers.
-    """
-    judged = _Judge(_prepare_points(points, config), MeshRaycaster(mesh), intrinsics, config, None).score(
-        np.asarray(camera_from_mesh, dtype=np.float64), "given"
-    )
-    return judged.fitness, judged.rmse
 
 
 # ---------------------------------------------------------------------------- starts
@@ -377,45 +353,6 @@ def _principal_frame(mesh) -> tuple[np.ndarray, np.ndarray]:
 # ---------------------------------------------------------------------------- refinement
 
 
-def _prepare_points(points: np.ndarray, config: ClassicalRegisterConfig) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    points = points[np.all(np.isfinite(points), axis=1)]
-    if len(points) < 10:
-        raise RegistrationError(f"the partial cloud has {len(points)} valid points; at least 10 are needed")
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    reduced = np.asarray(cloud.voxel_down_sample(config.voxel_size).points)
-    if len(reduced) > config.max_points:
-        # A regular stride keeps the spatial spread and, unlike a random subset, is reproducible.
-        reduced = reduced[:: int(np.ceil(len(reduced) / config.max_points))]
-    if np.linalg.matrix_rank(reduced - reduced.mean(axis=0), tol=1e-6) < 2:
-        raise RegistrationError("the partial cloud is degenerate (all points on a line)")
-    return reduced
-
-
-def _visible_side(
-    raycaster: MeshRaycaster, camera_from_mesh: np.ndarray, intrinsics: CameraIntrinsics, spacing: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Mesh-frame points and normals of the surface the camera sees under a pose.
-
-    The camera is coarsened so neighbouring rays land about ``spacing`` metres apart on the
-    object: enough samples for ICP, few enough to cost a millisecond.
-    """
-    centre = camera_from_mesh[:3, :3] @ raycaster.vertices.mean(axis=0) + camera_from_mesh[:3, 3]
-    depth = max(float(centre[2]), 1e-3)
-    factor = float(np.clip(depth / (spacing * intrinsics.fx), 0.05, 1.0))
-    camera = intrinsics.scaled(factor) if factor < 1.0 else intrinsics
-    view = raycaster.render(camera, camera_from_mesh)
-    v, u = np.nonzero(view.mask)
-    if len(v) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    z = view.depth[v, u].astype(np.float64)
-    points_camera = np.stack([(u - camera.cx) * z / camera.fx, (v - camera.cy) * z / camera.fy, z], axis=1)
-    rotation, translation = camera_from_mesh[:3, :3], camera_from_mesh[:3, 3]
-    points_mesh = (points_camera - translation) @ rotation
-    normals_mesh = view.normals[v, u].astype(np.float64) @ rotation
-    return points_mesh, normals_mesh
-
-
 def _refine(
     observed: np.ndarray,
     raycaster: MeshRaycaster,
@@ -439,7 +376,7 @@ def _refine(
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(observed))
     pose = camera_from_mesh.copy()
     if centre:
-        points, _ = _visible_side(raycaster, pose, intrinsics, config.voxel_size)
+        points, _ = visible_side(raycaster, pose, intrinsics, config.voxel_size)
         if len(points):
             seen_centre = pose[:3, :3] @ points.mean(axis=0) + pose[:3, 3]
             pose[:3, 3] += observed.mean(axis=0) - seen_centre
@@ -447,7 +384,7 @@ def _refine(
         if distance > config.visible_side_below:
             target = whole_surface
         else:
-            points, normals = _visible_side(raycaster, pose, intrinsics, config.voxel_size)
+            points, normals = visible_side(raycaster, pose, intrinsics, config.voxel_size)
             if len(points) < 10:
                 break  # the pose put the mesh out of view; the judge will score it as it is
             target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
@@ -490,87 +427,7 @@ def _plausible_step(before: np.ndarray, after: np.ndarray, centre: np.ndarray, d
     return bool(shift <= 5 * distance and cosine >= np.cos(np.radians(45.0)))
 
 
-class _Judge:
-    """Fitness and RMSE of a pose: observed points explained by the mesh surface the camera sees.
-
-    The visible side is ray-cast densely (``judge_spacing`` apart); an observed point's distance
-    to it is the point-to-plane distance to its nearest visible sample, plus whatever in-plane
-    offset the sampling cannot account for. Self-occlusion, the mesh's back and thin parts are
-    then handled exactly, which a closest-point query on the whole mesh would not do.
-    """
-
-    def __init__(
-        self,
-        observed: np.ndarray,
-        raycaster: MeshRaycaster,
-        intrinsics: CameraIntrinsics,
-        config: ClassicalRegisterConfig,
-        seen_depth: np.ndarray | None = None,
-    ) -> None:
-        self.observed = observed
-        self.raycaster = raycaster
-        self.intrinsics = intrinsics
-        self.config = config
-        self.seen_depth = seen_depth
-
-    def score(self, camera_from_mesh: np.ndarray, start: str) -> _Scored:
-        spacing = self.config.judge_spacing
-        points, normals = _visible_side(self.raycaster, camera_from_mesh, self.intrinsics, spacing)
-        if len(points) == 0:
-            return _Scored(camera_from_mesh, 0.0, float("inf"), start, 1.0, -self.config.free_space_weight)
-        distance = self._distances(camera_from_mesh, points, normals)
-        inlier = distance <= self.config.inlier_distance
-        fitness = float(inlier.mean())
-        rmse = float(np.sqrt(np.mean(distance[inlier] ** 2))) if inlier.any() else float("inf")
-        free_space = self._free_space(camera_from_mesh, points)
-        merit = fitness - self.config.free_space_weight * free_space
-        return _Scored(camera_from_mesh, fitness, rmse, start, free_space, merit)
-
-    def _free_space(self, camera_from_mesh: np.ndarray, points: np.ndarray) -> float:
-        """Share of the visible samples that the camera saw past (0 without a depth image)."""
-        if self.seen_depth is None:
-            return 0.0
-        placed = points @ camera_from_mesh[:3, :3].T + camera_from_mesh[:3, 3]
-        k = self.intrinsics
-        z = np.maximum(placed[:, 2], 1e-6)
-        u = np.floor(k.fx * placed[:, 0] / z + k.cx + 0.5).astype(np.int64)
-        v = np.floor(k.fy * placed[:, 1] / z + k.cy + 0.5).astype(np.int64)
-        inside = (placed[:, 2] > 1e-6) & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
-        seen = np.zeros(len(placed))
-        seen[inside] = self.seen_depth[v[inside], u[inside]]
-        known = seen > 0
-        if not known.any():
-            return 0.0
-        return float(np.mean(seen[known] > z[known] + self.config.free_space_margin))
-
-    def _distances(self, camera_from_mesh: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """``(N,)`` distance of each observed point to the visible samples' surface, metres."""
-        spacing = self.config.judge_spacing
-        rotation, translation = camera_from_mesh[:3, :3], camera_from_mesh[:3, 3]
-        in_mesh = (self.observed - translation) @ rotation
-        _, nearest = cKDTree(points).query(in_mesh)
-        offset = in_mesh - points[nearest]
-        along_normal = np.abs(np.einsum("ij,ij->i", offset, normals[nearest]))
-        in_plane = np.sqrt(np.maximum(0.0, np.einsum("ij,ij->i", offset, offset) - along_normal**2))
-        # A sample stands for the surface within about half a spacing around it.
-        return np.sqrt(along_normal**2 + np.maximum(0.0, in_plane - 0.5 * spacing) ** 2)
-
-
-def _conservative_depth(depth: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
-    """``(H, W)`` float32: each pixel's nearest valid depth in its 3x3 neighbourhood (0: none).
-
-    Free-space tests use it so that a surface just beside a silhouette is not called empty
-    because the ray next to it reached the far background.
-    """
-    if depth.shape != intrinsics.shape:
-        raise ValueError(f"depth shape {depth.shape} does not match the camera {intrinsics.shape}")
-    valid = np.isfinite(depth) & (depth > 0)
-    far = np.where(valid, depth, np.inf).astype(np.float32)
-    nearest = cv2.erode(far, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
-    return np.where(valid & np.isfinite(nearest), nearest, 0.0).astype(np.float32)
-
-
-def _choose(scored: list[_Scored], initial: np.ndarray, config: ClassicalRegisterConfig) -> _Scored:
+def _choose(scored: list[ScoredPose], initial: np.ndarray, config: ClassicalRegisterConfig) -> ScoredPose:
     """Best by merit (fitness less the free-space penalty), then RMSE, then closeness to the
     initial pose (ties per the config)."""
     best_merit = max(s.merit for s in scored)

@@ -29,7 +29,7 @@ Per call (:meth:`FoundationPoseRegistrar.register`):
    loaded once per process; the per-mesh estimator is built per call.
 3. The returned ``(4, 4)`` camera-from-mesh pose is re-orthonormalised (it comes back in
    float32) and scored exactly as the classical registrar scores its candidates
-   (:func:`scenecomplete.backends.classical.register.score_pose`: fitness = share of the
+   (:func:`scenecomplete.stages.pose_scoring.score_pose`: fitness = share of the
    object's partial-cloud points within ``inlier_distance`` of the mesh surface the camera
    sees under the pose, RMSE over those inliers), so the two registrars' numbers compare.
 
@@ -56,10 +56,6 @@ from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol
 import numpy as np
 from pydantic import Field
 
-from scenecomplete.backends.classical.register import (
-    ClassicalRegisterConfig,
-    score_pose,
-)
 from scenecomplete.backends.foundation._common import (
     TorchBackendConfig,
     Weights,
@@ -72,6 +68,7 @@ from scenecomplete.backends.foundation._common import find_local_dir
 from scenecomplete.errors import BackendUnavailable, InputError
 from scenecomplete.model import Pose
 from scenecomplete.stages.contracts import GenerationInput, Registration
+from scenecomplete.stages.pose_scoring import PoseScoring, score_pose
 
 if TYPE_CHECKING:
     import trimesh
@@ -99,6 +96,9 @@ EstimatorFactory = Callable[["trimesh.Trimesh"], PoseEstimator]
 """Builds an estimator for one metric mesh (the seam a test or another estimator plugs into)."""
 
 
+_SCORING = PoseScoring()
+
+
 class FoundationPoseConfig(TorchBackendConfig):
     """Model-based 6-DoF pose with FoundationPose from the user's clone; scored like the classical registrar."""
 
@@ -113,16 +113,16 @@ class FoundationPoseConfig(TorchBackendConfig):
     dtype: Literal["auto"] = Field(default="auto", description="FoundationPose chooses its own precision (amp); only 'auto'.")
     refine_iterations: int = Field(default=5, ge=1, le=50, description="Pose refinement iterations (upstream's and the paper's: 5).")
     voxel_size: float = Field(
-        default=ClassicalRegisterConfig().voxel_size, gt=0.0, description="Scoring: voxel size of the observed cloud, metres."
+        default=_SCORING.voxel_size, gt=0.0, description="Scoring: voxel size of the observed cloud, metres."
     )
-    max_points: int = Field(default=ClassicalRegisterConfig().max_points, ge=50, description="Scoring: observed points kept.")
+    max_points: int = Field(default=_SCORING.max_points, ge=50, description="Scoring: observed points kept.")
     inlier_distance: float = Field(
-        default=ClassicalRegisterConfig().inlier_distance,
+        default=_SCORING.inlier_distance,
         gt=0.0,
         description="Scoring: an observed point this close to the visible surface is an inlier, metres.",
     )
     judge_spacing: float = Field(
-        default=ClassicalRegisterConfig().judge_spacing,
+        default=_SCORING.judge_spacing,
         gt=0.0,
         description="Scoring: spacing of the visible-side samples fitness is measured against, metres.",
     )
@@ -147,14 +147,9 @@ class FoundationPoseConfig(TorchBackendConfig):
         repo = self.repo_path()
         return {"refiner": repo / "weights" / REFINER_RUN, "scorer": repo / "weights" / SCORER_RUN}
 
-    def scoring(self) -> ClassicalRegisterConfig:
-        """The classical registrar's config with these scoring fields (what score_pose reads)."""
-        return ClassicalRegisterConfig(
-            voxel_size=self.voxel_size,
-            max_points=self.max_points,
-            inlier_distance=self.inlier_distance,
-            judge_spacing=self.judge_spacing,
-        )
+    def scoring(self) -> PoseScoring:
+        """The pose score's parameters: these fields, the classical registrar's free-space terms."""
+        return PoseScoring.of(self)
 
     def key_version(self) -> str:
         return "+".join([self.version, *(f"{k}.{weights_digest(v)}" for k, v in sorted(self.weights_dirs().items()))])

@@ -9,14 +9,13 @@ import trimesh
 from scenecomplete.backends.classical.register import (
     ClassicalRegisterConfig,
     ClassicalRegistrar,
-    RegistrationError,
     register_mesh,
-    score_pose,
 )
 from scenecomplete.geometry.camera import backproject
 from scenecomplete.geometry.render import render_mesh, render_meshes
 from scenecomplete.model import CameraIntrinsics, Pose, RGBDFrame
 from scenecomplete.stages.contracts import AmodalView, GenerationInput, SceneContext
+from scenecomplete.stages.pose_scoring import PoseScoring, RegistrationError, score_pose
 from scenecomplete.stages.registry import load_backend_config
 
 CAMERA = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
@@ -148,7 +147,7 @@ def test_never_worse_than_the_initial_pose() -> None:
     ball = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
     config = ClassicalRegisterConfig()
     result = register_mesh(points, ball, truth, CAMERA, TABLE, config)
-    initial_fitness, _ = score_pose(points, ball, truth, CAMERA, config)
+    initial_fitness, _ = score_pose(points, ball, truth, CAMERA, config.scoring())
     assert result.fitness >= initial_fitness
 
 
@@ -161,10 +160,10 @@ def test_back_of_the_mesh_does_not_explain_the_observation() -> None:
     truth[:3, 3] = [0.0, 0.0, 0.6]
     points = partial_cloud(slab, truth)
     config = ClassicalRegisterConfig()
-    in_front, _ = score_pose(points, slab, truth, CAMERA, config)
+    in_front, _ = score_pose(points, slab, truth, CAMERA, config.scoring())
     behind = truth.copy()
     behind[2, 3] -= 0.02
-    on_back, _ = score_pose(points, slab, behind, CAMERA, config)
+    on_back, _ = score_pose(points, slab, behind, CAMERA, config.scoring())
     assert in_front > 0.95 and on_back < 0.05
 
 
@@ -174,7 +173,7 @@ def test_thin_plate_with_sensor_noise_fits() -> None:
     plate = trimesh.creation.box((0.12, 0.12, 0.004))
     truth = np.eye(4)
     truth[:3, 3] = [0.0, 0.0, 0.6]
-    fitness, rmse = score_pose(partial_cloud(plate, truth), plate, truth, CAMERA, ClassicalRegisterConfig())
+    fitness, rmse = score_pose(partial_cloud(plate, truth), plate, truth, CAMERA, ClassicalRegisterConfig().scoring())
     assert fitness > 0.95 and rmse < 0.002
 
 
@@ -218,3 +217,10 @@ def test_collinear_points_are_an_error() -> None:
     line = np.stack([np.linspace(-0.05, 0.05, 50), np.zeros(50), np.full(50, 0.6)], axis=1)
     with pytest.raises(RegistrationError, match="degenerate"):
         register_mesh(line, BOX, np.eye(4), CAMERA, TABLE, ClassicalRegisterConfig())
+
+
+def test_the_registrars_score_poses_alike():
+    from scenecomplete.backends.foundation.foundationpose import FoundationPoseConfig
+
+    assert ClassicalRegisterConfig().scoring() == PoseScoring() == FoundationPoseConfig().scoring()
+    assert ClassicalRegisterConfig(inlier_distance=0.02).scoring().inlier_distance == 0.02

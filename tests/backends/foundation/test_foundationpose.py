@@ -12,10 +12,6 @@ import pytest
 import torch
 import trimesh
 
-from scenecomplete.backends.classical.register import (
-    ClassicalRegisterConfig,
-    score_pose,
-)
 from scenecomplete.backends.foundation import _common
 from scenecomplete.backends.foundation.foundationpose import (
     REFINER_RUN,
@@ -36,6 +32,7 @@ from scenecomplete.stages.contracts import (
     Registrar,
     SceneContext,
 )
+from scenecomplete.stages.pose_scoring import PoseScoring, score_pose
 from scenecomplete.stages.registry import load_backend_config
 from scenecomplete.stages.shared import lift_mask
 
@@ -149,7 +146,7 @@ class TestRegister:
         assert call["depth"].dtype == np.float32 and np.all(np.isfinite(call["depth"]))
         # Its pose, as a Registration scored exactly like the classical registrar's.
         assert np.allclose(registration.pose.as_matrix(), _true_pose(), atol=1e-5)
-        expected = score_pose(request.points, mesh, registration.pose.as_matrix(), K, ClassicalRegisterConfig())
+        expected = score_pose(request.points, mesh, registration.pose.as_matrix(), K, PoseScoring())
         assert (registration.fitness, registration.rmse) == pytest.approx(expected)
         assert registration.fitness > 0.95 and registration.rmse < 0.002
         # Upstream's reseeding did not leak out.
