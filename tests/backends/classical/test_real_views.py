@@ -8,11 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from scenecomplete.backends.classical.tabletop import (
-    TabletopParams,
-    _occluding_steps,
-    analyze_tabletop,
-)
+from scenecomplete.backends.classical.tabletop import TabletopParams, analyze_tabletop
+from scenecomplete.backends.classical.tabletop.merge import occluding_steps
 from scenecomplete.geometry.camera import pixel_rays
 from scenecomplete.geometry.plane import plane_angle_deg
 from scenecomplete.model import CameraIntrinsics, RGBDFrame
@@ -135,7 +132,7 @@ def test_a_smoothed_depth_step_is_occluding_and_a_convex_crease_is_not():
     slope = (0.70 + 0.002 * u).astype(np.float32)
     params = TabletopParams()
     for depth, expected in ((ramp, True), (crease, False), (slope, False)):
-        steps, first_front, second_front = _occluding_steps(np.repeat(depth[None], 5, axis=0), labels, 1, params)
+        steps, first_front, second_front = occluding_steps(np.repeat(depth[None], 5, axis=0), labels, 1, params)
         assert steps[:, 19].all() == expected
         assert not steps[:, :15].any() and not steps[:, 24:].any()
         # At the ramp the near side (the first) is in front; elsewhere nobody is.
