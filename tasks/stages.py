@@ -151,16 +151,37 @@ def gpu_slot(tag: str | None = None) -> Iterator[None]:
     Inside a task run the slot is leased to that run, as the task engine does for tags, so the
     UI shows who holds it and a crashed worker's slot is freed when its lease expires.
     """
-    # The engine's own context manager (prefect.concurrency.sync.concurrency is the same, but
-    # warns on every call when no limit exists — a CPU-only deployment has none).
-    from prefect.concurrency._sync import concurrency
+    from prefect.concurrency.sync import concurrency
+
+    name = f"tag:{tag or gpu_tag()}"
+    # Prefect's context manager warns on every call when the limit does not exist, and a
+    # CPU-only deployment has none: only a limit someone created is metered.
+    if not _limit_exists(name):
+        yield
+        return
+    with concurrency(name, occupy=1, holder=_lease_holder(), lease_duration=60):
+        yield
+
+
+def _limit_exists(name: str) -> bool:
+    from prefect import get_client
+    from prefect.exceptions import ObjectNotFound
+
+    with get_client(sync_client=True) as client:
+        try:
+            client.read_global_concurrency_limit_by_name(name)
+        except ObjectNotFound:
+            return False
+    return True
+
+
+def _lease_holder() -> Any:
+    """The task run a slot is leased to (None outside a task run)."""
+    from prefect.client.schemas.objects import ConcurrencyLeaseHolder
     from prefect.context import TaskRunContext
-    from prefect.types._concurrency import ConcurrencyLeaseHolder
 
     context = TaskRunContext.get()
-    holder = ConcurrencyLeaseHolder(type="task_run", id=context.task_run.id) if context else None
-    with concurrency(f"tag:{tag or gpu_tag()}", occupy=1, holder=holder, lease_duration=60, suppress_warnings=True):
-        yield
+    return ConcurrencyLeaseHolder(type="task_run", id=context.task_run.id) if context else None
 
 
 class MeteredExecutor(InProcessExecutor):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import pytest
 from prefect.client.orchestration import get_client
 
@@ -11,7 +13,7 @@ from scenecomplete.errors import InputError, StorageError, TransientError
 from scenecomplete.model import SceneStatus
 from scenecomplete.storage import ArtifactStore
 from tasks.retry import RETRY_DELAYS, is_transient, retry_delays
-from tasks.stages import gpu_tag, stage_tags
+from tasks.stages import gpu_slot, gpu_tag, stage_tags
 from tests.flows.backends import (
     CountingGenerateConfig,
     GpuGenerateConfig,
@@ -85,6 +87,14 @@ def test_gpu_stages_are_tagged_and_metered_by_the_gpu_limit(box_dataset, tmp_pat
     finally:
         with get_client(sync_client=True) as client:
             client.delete_concurrency_limit_by_tag("gpu")
+
+
+def test_a_gpu_slot_without_a_limit_neither_waits_nor_warns(caplog):
+    # A CPU-only deployment creates no gpu limit; its GPU steps must not log a warning each.
+    with caplog.at_level(logging.DEBUG, logger="prefect"):
+        with gpu_slot("gpu-nowhere"):
+            pass
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
 
 
 def test_a_damaged_stored_step_is_recomputed_not_served_from_prefects_cache(box_dataset, tmp_path):
