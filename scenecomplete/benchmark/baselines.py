@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from scenecomplete.datasets.meshes import object_mesh_in_camera
 from scenecomplete.errors import LimitExceeded
 from scenecomplete.geometry.plane import fit_plane_ransac, orient_plane, signed_distance
 from scenecomplete.model import RGBDFrame, SceneSample
@@ -157,7 +158,7 @@ def hull_extrude(sample: SceneSample) -> Reconstruction:
 def oracle(sample: SceneSample) -> Reconstruction:
     """The ground-truth meshes themselves."""
     masks = _gt_masks(sample)
-    meshes = [o.mesh_in_camera() for o in sample.ground_truth.objects]
+    meshes = [object_mesh_in_camera(o) for o in sample.ground_truth.objects]
     return Reconstruction(meshes, masks, list(range(len(meshes))), estimate_table_plane(sample.frame, masks))
 
 

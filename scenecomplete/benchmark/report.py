@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from scenecomplete.benchmark.baselines import LABELS
+from scenecomplete.datasets.meshes import object_mesh_in_camera
 from scenecomplete.pipeline.export import instance_panel
 from scenecomplete.storage.codecs import encode_png
 
@@ -129,7 +130,7 @@ def depth_colour(depth: np.ndarray) -> np.ndarray:
 def write_preview(path: Path, sample, reconstructions: dict[str, Any]) -> None:
     """Input RGB, depth, ground truth and each method's reconstruction, rendered from the camera."""
     frame = sample.frame
-    gt = [o.mesh_in_camera() for o in sample.ground_truth.objects]
+    gt = [object_mesh_in_camera(o) for o in sample.ground_truth.objects]
     panels = [np.asarray(frame.rgb), depth_colour(np.asarray(frame.depth)), instance_panel(gt, frame.intrinsics, frame.rgb)]
     for recon in reconstructions.values():
         panels.append(instance_panel(recon.meshes, frame.intrinsics, frame.rgb))

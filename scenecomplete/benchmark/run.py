@@ -26,6 +26,7 @@ from scenecomplete.benchmark.baselines import (
 )
 from scenecomplete.datasets import open_dataset
 from scenecomplete.datasets.io import join_url
+from scenecomplete.datasets.meshes import object_mesh_in_camera
 from scenecomplete.errors import ConfigError
 from scenecomplete.evaluation import MetricsConfig, scene_metrics
 from scenecomplete.evaluation.matching import match_by_masks
@@ -322,7 +323,7 @@ def score_scene(
     if gt is None or not gt.objects:
         raise ValueError(f"{sample.frame.scene_id}: the benchmark needs ground truth")
     sidecar = _sidecar(dataset_url, sample) or {}
-    gt_meshes = [o.mesh_in_camera() for o in gt.objects]
+    gt_meshes = [object_mesh_in_camera(o) for o in gt.objects]
     gt_masks = np.stack([o.visible_mask for o in gt.objects])
     if "table_plane_camera" in sidecar:
         table = np.asarray(sidecar["table_plane_camera"], dtype=np.float64)

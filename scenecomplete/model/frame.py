@@ -7,10 +7,7 @@ images, and is what crosses process boundaries.
 
 from __future__ import annotations
 
-import functools
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
-
+from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -20,10 +17,6 @@ from scenecomplete.model.camera import CameraIntrinsics
 from scenecomplete.model.objects import Provenance
 from scenecomplete.model.pose import Pose
 from scenecomplete.validation import check_scene_id
-
-if TYPE_CHECKING:
-    import trimesh
-
 
 @dataclass(frozen=True, eq=False)
 class RGBDFrame:
@@ -97,7 +90,8 @@ class GroundTruthObject:
         instance_id: index of this instance within the scene (unique per scene).
         name: human-readable object name.
         pose: object-to-camera transform, metres.
-        mesh_source: path or URL of the object model, in the object frame.
+        mesh_source: path or URL of the object model, in the object frame (read by
+            :func:`scenecomplete.datasets.meshes.object_mesh`).
         mesh_unit_scale: factor that converts the model file's units to metres (0.001 for mm).
         visible_mask: ``(H, W)`` bool, pixels where this object is the first surface seen.
         amodal_mask: ``(H, W)`` bool, the object's full silhouette ignoring occluders.
@@ -113,45 +107,6 @@ class GroundTruthObject:
     visible_mask: np.ndarray | None = None
     amodal_mask: np.ndarray | None = None
     visible_fraction: float | None = None
-    _mesh: "trimesh.Trimesh | None" = field(default=None, repr=False)
-
-    def load_mesh(self) -> "trimesh.Trimesh":
-        """The object model in its object frame, in metres (loaded once)."""
-        if self._mesh is None:
-            self._mesh = _load_mesh_in_metres(self.mesh_source, self.mesh_unit_scale)
-        return self._mesh
-
-    def mesh_in_camera(self) -> "trimesh.Trimesh":
-        """A copy of the model placed in the camera frame."""
-        mesh = self.load_mesh().copy()
-        mesh.apply_transform(self.pose.as_matrix())
-        return mesh
-
-
-@functools.lru_cache(maxsize=256)
-def _load_mesh_cached(source: str, unit_scale: float, version: str) -> "trimesh.Trimesh":
-    from scenecomplete.storage.codecs import load_mesh_file
-
-    mesh = load_mesh_file(source)
-    if unit_scale != 1.0:
-        mesh.apply_scale(unit_scale)
-    return mesh
-
-
-def _file_version(source: str) -> str:
-    """Size and modification time, so a file rewritten at the same path is read again."""
-    import fsspec
-
-    try:
-        fs, path = fsspec.core.url_to_fs(source)
-        info = fs.info(path)
-    except (OSError, ValueError):
-        return ""  # the loader reports a missing file with its own message
-    return f"{info.get('size')}:{info.get('mtime', info.get('created', ''))}"
-
-
-def _load_mesh_in_metres(source: str, unit_scale: float) -> "trimesh.Trimesh":
-    return _load_mesh_cached(source, float(unit_scale), _file_version(source)).copy()
 
 
 @dataclass(eq=False)

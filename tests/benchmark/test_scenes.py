@@ -23,6 +23,7 @@ from scenecomplete.benchmark.scenes import (
     table_plane_in_camera,
     write_benchmark_set,
 )
+from scenecomplete.datasets.meshes import object_mesh, object_mesh_in_camera
 from scenecomplete.geometry.camera import backproject
 
 SEEDS = (0, 1, 2, 3)
@@ -213,7 +214,7 @@ def test_to_sample_gives_a_frame_and_ground_truth(scenes):
     assert np.allclose(sample.ground_truth.table_plane, scene.table_plane_camera)
     for truth, obj in zip(sample.ground_truth.objects, scene.objects):
         assert truth.name == obj.name and truth.object_id == obj.obj_id
-        mesh = truth.mesh_in_camera()
+        mesh = object_mesh_in_camera(truth)
         assert mesh.is_watertight
         assert np.allclose(mesh.vertices, obj.mesh_in_camera().vertices)
 
@@ -240,7 +241,7 @@ def test_bop_round_trip(tmp_path):
             assert np.array_equal(read.visible_mask, obj.visible_mask)
             assert np.array_equal(read.amodal_mask, obj.amodal_mask)
             assert read.visible_fraction == pytest.approx(obj.visible_fraction)
-            mesh = read.load_mesh()
+            mesh = object_mesh(read)
             assert mesh.is_watertight
             assert np.allclose(mesh.bounds, obj.mesh().bounds, atol=1e-6)
         sidecar = json.loads((tmp_path / "test" / f"{index:06d}" / BENCHMARK_SIDECAR).read_text())

@@ -15,6 +15,7 @@ from scenecomplete.datasets.bop import (
     write_bop_frame,
     write_bop_models,
 )
+from scenecomplete.datasets.meshes import object_mesh
 from scenecomplete.errors import InputError
 from scenecomplete.model import CameraIntrinsics, Pose
 
@@ -90,7 +91,7 @@ class TestReaderSmoke:
         try:
             reader = open_dataset("memory://bop-copy")
             assert isinstance(reader, BopReader)
-            assert reader.read(FRAME_ID).ground_truth.objects[0].load_mesh().is_watertight
+            assert object_mesh(reader.read(FRAME_ID).ground_truth.objects[0]).is_watertight
         finally:
             memory.rm("/bop-copy", recursive=True)
 
@@ -147,7 +148,7 @@ class TestReaderNumbers:
 
     def test_mesh_loads_in_metres(self, bop_root, frame):
         obj = BopReader(str(bop_root)).read(FRAME_ID).ground_truth.objects[0]
-        np.testing.assert_allclose(obj.load_mesh().extents, frame.objects[0].size_m, atol=1e-9)
+        np.testing.assert_allclose(object_mesh(obj).extents, frame.objects[0].size_m, atol=1e-9)
 
     def test_nearly_orthonormal_rotation_is_accepted(self, bop_root, files, frame):
         # BOP files store rotations with a few decimals; that rounding is no error.
@@ -436,7 +437,7 @@ class TestWriterNumbers:
             np.testing.assert_array_equal(loaded.visible_mask, expected.visible)
             np.testing.assert_array_equal(loaded.amodal_mask, expected.amodal)
             assert loaded.visible_fraction == pytest.approx(expected.visible.sum() / expected.amodal.sum())
-            np.testing.assert_allclose(loaded.load_mesh().extents, expected.size_m, atol=1e-9)
+            np.testing.assert_allclose(object_mesh(loaded).extents, expected.size_m, atol=1e-9)
         assert [o.name for o in sample.ground_truth.objects] == ["cracker_box", "obj_000006"]
 
     def test_table_plane_round_trip(self, tmp_path, frame, files):

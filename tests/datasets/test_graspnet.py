@@ -8,6 +8,7 @@ import scipy.io
 
 from scenecomplete.datasets import open_dataset
 from scenecomplete.datasets.graspnet import GraspNetReader, read_graspnet_meta, table_plane_from_graspnet
+from scenecomplete.datasets.meshes import object_mesh
 from scenecomplete.errors import ConfigError, InputError
 
 FRAME_ID = "scene_0000-realsense-0000"
@@ -60,7 +61,7 @@ class TestSmoke:
 
     def test_mesh_loads_in_metres(self, graspnet_root, frame):
         obj = GraspNetReader(str(graspnet_root)).read(FRAME_ID).ground_truth.objects[0]
-        np.testing.assert_allclose(obj.load_mesh().extents, frame.objects[0].size_m, atol=1e-9)
+        np.testing.assert_allclose(object_mesh(obj).extents, frame.objects[0].size_m, atol=1e-9)
 
     def test_open_dataset_detects_the_layout(self, graspnet_root):
         assert GraspNetReader.detect(str(graspnet_root))
