@@ -174,3 +174,14 @@ LABELS = {
     "oracle": "Oracle",
     "pipeline": "SceneComplete",
 }
+
+VARIANTS = {"_seed0": "seed 0 only", "_best_of_k": "each object's best of K, picked with the ground truth"}
+"""Method-name suffixes of the pipeline's comparison rows, with their report labels."""
+
+
+def base_method(method: str) -> str:
+    """The method a comparison row belongs to (``pipeline_seed0`` -> ``pipeline``)."""
+    for suffix in VARIANTS:
+        if method.endswith(suffix):
+            return method[: -len(suffix)]
+    return method

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from scenecomplete.benchmark import report
 from scenecomplete.datasets.io import join_url, read_json, read_label_image
 from scenecomplete.errors import InputError
 from scenecomplete.evaluation.matching import mask_iou_matrix, match_by_masks
@@ -517,7 +518,6 @@ def run_real_benchmark(
 
     A frame that fails is recorded with its error and the run goes on.
     """
-    from scenecomplete.benchmark import report
     from scenecomplete.benchmark.run import PipelineMethod
     from scenecomplete.datasets import open_dataset
 

@@ -7,15 +7,13 @@ from typing import Any
 
 import numpy as np
 
-from scenecomplete.benchmark.baselines import LABELS
+from scenecomplete.benchmark.baselines import LABELS, VARIANTS, base_method
 from scenecomplete.datasets.meshes import object_mesh_in_camera
 from scenecomplete.pipeline.export import instance_panel
 from scenecomplete.storage.codecs import encode_png
 
 
 def _label(method: str) -> str:
-    from scenecomplete.benchmark.run import VARIANTS, base_method
-
     base = base_method(method)
     if base != method:
         return f"{LABELS.get(base, base)} ({VARIANTS[method[len(base):]]})"

@@ -19,9 +19,12 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from scenecomplete.benchmark import report
 from scenecomplete.benchmark.baselines import (
     BASELINES,
+    VARIANTS,
     Reconstruction,
+    base_method,
     estimate_table_plane,
 )
 from scenecomplete.datasets import open_dataset
@@ -116,18 +119,6 @@ def _category(name: str) -> str:
     return ycb_category(name) if name in ycb_object_names() else "other"
 
 
-VARIANTS = {"_seed0": "seed 0 only", "_best_of_k": "each object's best of K, picked with the ground truth"}
-"""Method-name suffixes of the pipeline's comparison rows, with their report labels."""
-
-
-def base_method(method: str) -> str:
-    """The method a comparison row belongs to (``pipeline_seed0`` -> ``pipeline``)."""
-    for suffix in VARIANTS:
-        if method.endswith(suffix):
-            return method[: -len(suffix)]
-    return method
-
-
 class PipelineMethod:
     """The pipeline as a benchmark method; also yields the seed-0-only scene for comparison and
     keeps every object's hypotheses (``last_hypotheses``) for the best-of-K row."""
@@ -210,8 +201,6 @@ def run_benchmark(
     describe a set this run would generate. ``overrides`` are the pipeline method's
     ``stage.field`` settings (as ``scenecomplete run --set``).
     """
-    from scenecomplete.benchmark import report
-
     out_dir = Path(out_dir)
     (out_dir / "scenes").mkdir(parents=True, exist_ok=True)
     # The configuration first: a bad setting fails before minutes of building a set.
