@@ -29,7 +29,7 @@ Two model families:
 - ``architecture="sd_inpaint"`` (default): any diffusers inpainting pipeline folder
   (``AutoPipelineForInpainting``: Stable Diffusion 1.5/2 inpainting, SDXL inpainting, ...),
   with an optional LoRA adapter in the diffusers format that
-  :mod:`scenecomplete.backends.foundation.lora_train` writes (``pytorch_lora_weights.safetensors``),
+  :mod:`scenecomplete.training.lora_train` writes (``pytorch_lora_weights.safetensors``),
   loaded with ``pipeline.load_lora_weights`` (peft backend).
 - ``architecture="brushnet"``: the paper's BrushNet. BrushNet is not in diffusers releases; its
   authors ship a fork (``pip install -e`` of the ``BrushNet`` repository's diffusers) that adds
@@ -73,7 +73,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 DEFAULT_PROMPT_TEMPLATE = "a photo of a {prompt}, white background"
-"""The inpainter's text prompt; the LoRA training captions (:mod:`.lora_data`) use the same."""
+"""The inpainter's text prompt; the LoRA training captions (:mod:`scenecomplete.training.lora_data`) use the same."""
 
 LORA_WEIGHT_NAME = "pytorch_lora_weights.safetensors"
 """File name of a diffusers-format LoRA adapter (what ``save_lora_weights`` writes)."""
@@ -190,7 +190,7 @@ class DiffusionInpaintConfig(TorchBackendConfig):
             kind = "a peft adapter folder" if self.architecture == "brushnet" else "a diffusers LoRA folder"
             raise BackendUnavailable(
                 f"DiffusionInpaintConfig.lora_dir = {str(path)!r} is not {kind} (no {marker}); train one with "
-                "`python -m scenecomplete.backends.foundation.lora_train --data DIR --base DIR --out DIR`"
+                "`python -m scenecomplete.training.lora_train --data DIR --base DIR --out DIR`"
             )
         return path
 

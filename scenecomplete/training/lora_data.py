@@ -30,7 +30,7 @@ Layout (PNG + JSONL, readable by any tool and by ``datasets``' ``imagefolder``):
 All randomness comes from one ``numpy.random.Generator`` seeded by ``seed``: the same arguments
 write the same files. Command line::
 
-    python -m scenecomplete.backends.foundation.lora_data --out DIR --count 5000 [--size 512] [--seed 0]
+    python -m scenecomplete.training.lora_data --out DIR --count 5000 [--size 512] [--seed 0]
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""LoRA fine-tuning of an inpainting UNet on the :mod:`.lora_data` set: the paper's adaptation.
+"""LoRA fine-tuning of an inpainting UNet on the :mod:`~scenecomplete.training.lora_data` set: the paper's adaptation.
 
 The recipe (diffusers' LoRA fine-tuning, applied to the inpainting objective):
 
@@ -25,7 +25,7 @@ generators seeded by ``seed``; the process's global generators are left as they 
 
 Command line::
 
-    python -m scenecomplete.backends.foundation.lora_train --data DIR --base DIR --out DIR \\
+    python -m scenecomplete.training.lora_train --data DIR --base DIR --out DIR \\
         [--steps 2000] [--rank 8] [--lr 1e-4] [--batch-size 4] [--device auto] [--dtype auto]
 
 The paper adapts BrushNet (its LoRA sits on the BrushNet branch); BrushNet is not part of
@@ -54,8 +54,8 @@ from scenecomplete.backends.foundation._common import (
     weights_digest,
 )
 from scenecomplete.backends.foundation.inpaint import LORA_WEIGHT_NAME
-from scenecomplete.backends.foundation.lora_data import read_metadata
 from scenecomplete.errors import InputError
+from scenecomplete.training.lora_data import read_metadata
 
 if TYPE_CHECKING:
     import torch
@@ -108,7 +108,7 @@ class LoraTrainingResult:
 
 
 class InpaintingSamples:
-    """The :mod:`.lora_data` set as tensors: ``(3, S, S)`` image in ``[-1, 1]``, ``(1, S, S)``
+    """The :mod:`~scenecomplete.training.lora_data` set as tensors: ``(3, S, S)`` image in ``[-1, 1]``, ``(1, S, S)``
     mask in ``{0, 1}`` (1 = paint) and the caption, resized to ``resolution`` when given."""
 
     def __init__(self, folder: str | Path, resolution: int | None = None) -> None:
@@ -169,7 +169,7 @@ def train_lora(
     """Fine-tune a LoRA adapter on the inpainting UNet of ``base`` with the samples in ``data``.
 
     Args:
-        data: a folder written by :func:`~scenecomplete.backends.foundation.lora_data.generate_lora_dataset`.
+        data: a folder written by :func:`~scenecomplete.training.lora_data.generate_lora_dataset`.
         base: a diffusers inpainting pipeline folder (9-channel UNet).
         out: where the adapter is written (created).
         settings: hyper-parameters.

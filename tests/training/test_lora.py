@@ -15,19 +15,19 @@ from scenecomplete.backends.foundation.inpaint import (
     DiffusionInpaintConfig,
     load_pipeline,
 )
-from scenecomplete.backends.foundation.lora_data import (
+from scenecomplete.errors import InputError
+from scenecomplete.training.lora_data import (
     brush_stroke_mask,
     generate_lora_dataset,
     occluder_mask,
     read_metadata,
 )
-from scenecomplete.backends.foundation.lora_data import main as lora_data_main
-from scenecomplete.backends.foundation.lora_train import (
+from scenecomplete.training.lora_data import main as lora_data_main
+from scenecomplete.training.lora_train import (
     LoraTrainingSettings,
     train_lora,
 )
-from scenecomplete.backends.foundation.lora_train import main as lora_train_main
-from scenecomplete.errors import InputError
+from scenecomplete.training.lora_train import main as lora_train_main
 from scripts.gpu_smoke import random_inpainting_pipeline
 
 OBJECTS = ["025_mug", "003_cracker_box"]
