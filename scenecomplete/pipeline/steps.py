@@ -211,6 +211,8 @@ def _run_cached(
         update={"digest": digest, "seconds": time.perf_counter() - started, "computed": True, "checksum": ""}
     )
     store.put_model(result_key, result.model_copy(update={"checksum": result_checksum(result)}))
+    # A run killed while it computed this step left its temporary files in this folder.
+    store.remove_stale_partials(result_key.rsplit("/", 1)[0])
     return result
 
 

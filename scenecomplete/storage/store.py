@@ -26,6 +26,8 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import re
+import socket
 import threading
 import time
 import uuid
@@ -63,6 +65,11 @@ LOCK_NAME = ".manifest.lock"
 # A version folder no manifest names is a commit in progress or one that died. Commits take
 # seconds; an hour leaves room for a slow store and clocks of different machines a little apart.
 ORPHAN_AGE_S = 3600.0
+
+# A local write's temporary file names its writer, so that one left by a killed process is
+# removed at once; one from another host (a shared filesystem) waits out ORPHAN_AGE_S.
+_HOST = re.sub(r"[^A-Za-z0-9-]", "_", socket.gethostname())[:64]
+
 _INSTALL_ATTEMPTS = 50
 
 log = logging.getLogger(__name__)
@@ -137,7 +144,8 @@ class ArtifactStore:
             if self._local:
                 directory = os.path.dirname(path)
                 os.makedirs(directory, exist_ok=True)
-                temporary = os.path.join(directory, f".{os.path.basename(path)}.{uuid.uuid4().hex}.partial")
+                name = f".{os.path.basename(path)}.{uuid.uuid4().hex}.{os.getpid()}@{_HOST}.partial"
+                temporary = os.path.join(directory, name)
                 try:
                     with open(temporary, "wb") as handle:
                         handle.write(data)
@@ -353,13 +361,26 @@ class ArtifactStore:
                 continue
             self.remove_version(scene_id, version)
             removed.append(version)
-        if self._local:
-            for folder, _, names in os.walk(self.path(self.scene_prefix(scene_id))):
-                for name in names:
-                    path = os.path.join(folder, name)
-                    with _suppress_os_error():
-                        if name.endswith(".partial") and now - os.path.getmtime(path) >= older_than_s:
-                            os.remove(path)
+        self.remove_stale_partials(self.scene_prefix(scene_id), older_than_s)
+        return removed
+
+    def remove_stale_partials(self, prefix: str, older_than_s: float = ORPHAN_AGE_S) -> int:
+        """Remove the temporary files of local writes below ``prefix`` that no writer will finish
+        (their process on this host is gone, or they are older than ``older_than_s``); returns
+        how many. Only local stores write them; elsewhere this does nothing."""
+        if not self._local:
+            return 0
+        removed = 0
+        now = time.time()
+        for folder, _, names in os.walk(self.path(prefix)):
+            for name in names:
+                path = os.path.join(folder, name)
+                with _suppress_os_error():
+                    if name.endswith(".partial") and (
+                        _writer_is_gone(name) or now - os.path.getmtime(path) >= older_than_s
+                    ):
+                        os.remove(path)
+                        removed += 1
         return removed
 
     # ------------------------------------------------------------------ manifest install
@@ -492,6 +513,23 @@ def _precondition_failed(error: BaseException) -> bool:
         if isinstance(seen, OSError) and seen.errno == errno.EINVAL and "precondition" in str(seen).lower():
             return True
         seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def _writer_is_gone(partial_name: str) -> bool:
+    """True when a ``.partial`` file's writer was a process of this host that no longer runs."""
+    parts = partial_name.rsplit(".", 2)
+    if len(parts) != 3:
+        return False
+    pid, _, host = parts[1].partition("@")
+    if host != _HOST or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # it runs, as another user
+        return False
     return False
 
 

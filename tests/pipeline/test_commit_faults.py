@@ -24,7 +24,7 @@ from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.runner import reconstruct_frame
 from scenecomplete.storage import ArtifactStore
 from tests.pipeline.simple_backends import REGISTER_V2, SIMPLE, box_frame
-from tests.support.scenes import assert_consistent, partial_files, stray_files
+from tests.support.scenes import assert_consistent, killed_write, partial_files, stray_files
 
 THREE_BOXES = ((-0.15, 0.0), (0.0, 0.02), (0.15, -0.02))
 ONE_BOX = ((0.05, 0.0),)
@@ -255,3 +255,17 @@ def test_twenty_concurrent_commits_of_one_scene_are_consistent(template, tmp_pat
     assert assert_consistent(store, "boxes") in manifests
     assert stray_files(store, "boxes") == set()  # every replaced version was removed
     assert partial_files(str(root)) == []
+
+
+def test_a_step_killed_while_writing_leaves_no_temporary_file_after_its_rerun(tmp_path):
+    store = ArtifactStore(f"file://{tmp_path}/out")
+    first = _old_run(store)
+    register = next(k for k in store.list("artifacts/register") if k.endswith("/result.json"))
+    store.delete(register)  # as if the run had been killed while it wrote this step
+    killed_write(store.url, register.replace("result.json", "mesh.ply"))
+    assert len(partial_files(str(tmp_path))) == 1
+
+    second = _old_run(store)
+    assert {t.stage: t.calls for t in second.timings}["register"] == 1
+    assert partial_files(str(tmp_path)) == []
+    assert_consistent(store, first.scene_id)

@@ -13,6 +13,8 @@ import trimesh
 from scenecomplete.errors import ArtifactNotFound, InputError, StorageError
 from scenecomplete.model import SceneManifest, SceneStatus
 from scenecomplete.storage import ArtifactStore, artifact_digest, artifact_key, canonical_json
+from scenecomplete.storage.store import _HOST
+from tests.support.scenes import killed_write, partial_files
 
 
 @pytest.fixture(params=["memory", "file"])
@@ -128,6 +130,22 @@ class TestAtomicity:
         monkeypatch.undo()
         assert store.get_bytes("k/a.json") == b"[1]"  # the old version is intact
         assert store.list("k") == ["k/a.json"]  # the temporary file is hidden from listings
+
+    def test_temporary_files_of_killed_writers_are_removed_and_live_ones_kept(self, tmp_path):
+        store = ArtifactStore(str(tmp_path / "s"))
+        killed_write(store.url, "artifacts/generate/x/d1/mesh.ply")
+        [killed] = partial_files(str(tmp_path))
+        folder = os.path.dirname(killed)
+        live = os.path.join(folder, f".mesh.ply.{uuid.uuid4().hex}.{os.getpid()}@{_HOST}.partial")
+        foreign_young = os.path.join(folder, f".mesh.ply.{uuid.uuid4().hex}.123@another-host.partial")
+        foreign_old = os.path.join(folder, f".mesh.ply.{uuid.uuid4().hex}.456@another-host.partial")
+        for path in (live, foreign_young, foreign_old):
+            open(path, "wb").close()
+        two_hours_ago = os.path.getmtime(foreign_old) - 7200
+        os.utime(foreign_old, (two_hours_ago, two_hours_ago))
+
+        assert store.remove_stale_partials("artifacts") == 2
+        assert sorted(partial_files(str(tmp_path))) == sorted([live, foreign_young])
 
     def test_concurrent_reader_sees_whole_versions(self, tmp_path):
         store = ArtifactStore(str(tmp_path / "s"))

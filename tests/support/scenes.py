@@ -46,3 +46,22 @@ def stray_files(store: ArtifactStore, scene_id: str) -> set[str]:
 def partial_files(root: str) -> list[str]:
     """Temporary files left anywhere below a local directory."""
     return [os.path.join(folder, name) for folder, _, names in os.walk(root) for name in names if name.endswith(".partial")]
+
+
+_KILLED_WRITER = """
+import os, signal, sys
+from scenecomplete.storage import ArtifactStore
+os.replace = lambda source, target: os.kill(os.getpid(), signal.SIGKILL)  # killed before the rename
+ArtifactStore(sys.argv[1]).put_bytes(sys.argv[2], b"written by a process that was killed")
+"""
+
+
+def killed_write(store_url: str, key: str) -> None:
+    """Write ``key`` in a child process that is killed with SIGKILL before its rename, as a
+    kill -9 in the middle of a local write leaves its temporary file."""
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    child = subprocess.run([sys.executable, "-c", _KILLED_WRITER, store_url, key], cwd=repo, capture_output=True)
+    assert child.returncode == -9, child.stderr.decode()
