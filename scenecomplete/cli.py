@@ -144,13 +144,14 @@ def run(
 ) -> None:
     """Reconstruct every frame of INPUT in this process (no Prefect server needed).
 
-    Each scene's result lands under OUT/scenes/<scene_id>/: scene.glb, objects/*.ply,
-    poses.json, preview.png and manifest.json (written last). A scene that fails for any reason
-    (a bad file, frame_budget_s (default 300 s) or max_objects (default 40) exceeded, an
-    internal error) gets a failed manifest there saying in which stage, object and seed, and
-    why; the others go on. OUT/runs/run-<time>.json lists every scene's outcome, and .log
-    beside it holds the run's log with any traceback. Exit code: 0 all scenes done, 1 some
-    failed, 2 an error stopped the run, 130 interrupted (Ctrl-C).
+    Each scene's result is OUT/scenes/<scene_id>/manifest.json (written last), which names its
+    files under OUT/scenes/<scene_id>/v/<version>/: scene.glb, objects/*.ply, poses.json and
+    preview.png (see docs/storage.md); each scene's line says where its scene.glb is. A scene
+    that fails for any reason (a bad file, frame_budget_s (default 300 s) or max_objects
+    (default 40) exceeded, an internal error) gets a failed manifest there saying in which
+    stage, object and seed, and why; the others go on. OUT/runs/run-<time>.json lists every
+    scene's outcome, and .log beside it holds the run's log with any traceback. Exit code: 0 all
+    scenes done, 1 some failed, 2 an error stopped the run, 130 interrupted (Ctrl-C).
     """
     from rich.progress import Progress
 
@@ -195,8 +196,10 @@ def run(
             else:
                 manifest = result.manifest
                 note = f" — {manifest.message}" if manifest.message else ""
-                _say(f"{result.scene_id}: {manifest.status.value}, {len(manifest.objects)} object(s) → "
-                     f"{store.uri(store.scene_prefix(result.scene_id))}{note}", out=stdout)
+                glb = manifest.files.get("scene_glb")
+                where = store.uri(glb.key) if glb is not None else store.uri(store.scene_prefix(result.scene_id))
+                _say(f"{result.scene_id}: {manifest.status.value}, {len(manifest.objects)} object(s) → {where}{note}",
+                     out=stdout)
             progress.advance(bar)
 
         try:
@@ -401,13 +404,15 @@ def demo(
 ) -> None:
     """Build one YCB tabletop scene, reconstruct it with the classical profile, score it.
 
-    Writes the scene as a BOP dataset under OUT/input, the reconstruction (scene.glb,
-    objects/*.ply, poses.json, preview.png, manifest.json) under OUT/pipeline-store/scenes/, and
-    prints the metrics beside the HullExtrude reference and the raw partial cloud.
+    Writes the scene as a BOP dataset under OUT/input and the reconstruction under
+    OUT/pipeline-store/scenes/<id>/ (manifest.json naming scene.glb, objects/*.ply, poses.json
+    and preview.png in v/<version>/), and prints the metrics beside the HullExtrude reference and
+    the raw partial cloud, and where scene.glb is.
     """
     from pathlib import Path
 
     from scenecomplete.benchmark.run import ensure_default_set, run_benchmark
+    from scenecomplete.storage import ArtifactStore
 
     root = Path(out)
     with console.status(f"generating scene {seed} (YCB meshes, RealSense-like noise)"):
@@ -425,9 +430,13 @@ def demo(
     for name, row in summary["methods"].items():
         table.add_row(name, f"{row['miou']:.3f}", f"{row['cd'] * 1e4:.2f}", f"{row['gc']:.1f}", str(row["objects"]))
     stdout.print(table)
-    scene_dir = next((root / "pipeline-store" / "scenes").iterdir())
-    stdout.print(f"reconstruction: {scene_dir}/ (scene.glb, objects/, poses.json, preview.png, manifest.json)")
-    stdout.print(f"report: {root / 'report.md'}")
+    store = ArtifactStore(str(root / "pipeline-store"))
+    [scene_id] = store.committed_scenes()
+    manifest = store.read_manifest(scene_id)
+    glb = manifest.files["scene_glb"]
+    _say(f"reconstruction: {store.path(glb.key)} (objects/, poses.json, preview.png beside it; "
+         f"{store.path(store.scene_key(scene_id, 'manifest.json'))} names every file)", out=stdout)
+    _say(f"report: {root / 'report.md'}", out=stdout)
 
 
 def _describe(sample) -> None:

@@ -108,6 +108,9 @@ def test_a_zero_byte_depth_that_sorts_first_fails_alone_with_a_record(tmp_path, 
     assert failed.status is SceneStatus.FAILED and "depth.png" in failed.message
     assert failed.failure.stage == "read" and failed.failure.expected
     assert [store.read_manifest(s).status for s in ("b", "c")] == [SceneStatus.COMPLETE] * 2
+    [done] = _lines(result, "b: complete")  # it says where the scene is, as its manifest names it
+    assert done.endswith(store.uri(store.read_manifest("b").files["scene_glb"].key))
+    assert "/scenes/b/v/" in done
     [summary] = _lines(result, "of 3 scene(s) failed")
     assert summary.startswith("1 of 3 scene(s) failed; each has a failed manifest at ")
     log_url = summary.rsplit("this run's log: ", 1)[1]
