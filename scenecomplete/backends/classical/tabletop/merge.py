@@ -236,10 +236,11 @@ def merge_regions(
             # depth jump, a container's far rim is as high as its near one, while an object
             # behind has a top of its own.
             return params.colour_merge + distance
-        if not cut and completes(a, b):
+        if not cut and total >= params.convex_merge_shared * perimeter[small] and completes(a, b):
             # Print, labels and the faces of one box differ in colour but join without a step
-            # or a concave crease, and together they complete one compact silhouette; two
-            # objects side by side leave a notch between them. After the colour matches.
+            # or a concave crease along much of their outline, and together they complete one
+            # compact silhouette; two objects side by side leave a notch between them, and two
+            # that touch at a corner share little outline. After the colour matches.
             return params.colour_merge + distance
         # A concave crease without a depth step between regions of one and the same colour is
         # most often a joint of one object (a drill's handle, a bottle's neck), not two objects;

@@ -91,6 +91,12 @@ class TabletopParams(BaseModel):
         gt=0,
         description="Union solidity (area over convex hull) at which regions of any colour merge across a smooth boundary.",
     )
+    convex_merge_shared: float = Field(
+        default=0.1,
+        ge=0,
+        le=1,
+        description="Fraction of the smaller region's outline two regions must share to merge as one convex silhouette.",
+    )
     seen_into_colour_merge: float = Field(
         default=20.0, gt=0, description="Colour distance below which a region seen behind another may be its inside."
     )
