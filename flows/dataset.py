@@ -38,12 +38,11 @@ from scenecomplete.model import SceneFailure, SceneManifest, SceneStatus
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.dataset import failure_line, failure_reason, run_scenes, store_recorder
 from scenecomplete.pipeline.export import stage_provenance
-from scenecomplete.stages.registry import STAGES
+from scenecomplete.pipeline.steps import STAGES, STEPS
+from scenecomplete.pipeline.table import calls_per_scene
 from scenecomplete.storage import ArtifactStore
 from tasks.retry import retry_options
 from tasks.scenes import reconstruct_scene_task
-
-PER_HYPOTHESIS_STAGES = ("inpaint", "generate", "scale", "register")
 
 
 class StageCount(BaseModel):
@@ -239,9 +238,7 @@ def stage_counts(manifest: SceneManifest, computed: bool = True) -> dict[str, St
 
     ``computed=False`` (a scene skipped as up to date) counts the calls with none computed.
     """
-    hypotheses = sum(len(placed.hypotheses) for placed in manifest.objects)
-    totals = {"enumerate": 1, "segment": 1, "select": int(bool(manifest.objects))}
-    totals.update({stage: hypotheses for stage in PER_HYPOTHESIS_STAGES})
+    totals = calls_per_scene(STEPS, sum(len(placed.hypotheses) for placed in manifest.objects))
     timings = {t.stage: t for t in manifest.timings} if computed else {}
     return {
         stage: StageCount(

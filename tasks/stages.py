@@ -35,6 +35,7 @@ from scenecomplete.pipeline.budget import FrameBudget
 from scenecomplete.pipeline.executor import InProcessExecutor, failing_as
 from scenecomplete.pipeline.results import StepResult
 from scenecomplete.stages.registry import BackendConfig
+from scenecomplete.storage import ArtifactStore
 from tasks.retry import retry_options
 
 GPU_TAG = "gpu"
@@ -58,13 +59,13 @@ def step_cache_key(context: Any, parameters: dict[str, Any]) -> str | None:
     store = parameters["store"]
     config = parameters["config"]
     # The frame's budget decides whether a step may start, never what it computes.
-    rest = [value for name, value in parameters.items() if name not in ("store", "config", "budget")]
+    inputs = {name: value for name, value in parameters.items() if name not in ("store", "config", "budget")}
     # Prefect's copy names artifacts it cannot vouch for: a damaged or deleted mesh behind it
     # would fail every rerun. Without a key the task runs the step, which recomputes the damage.
-    if not steps.is_stored(store, config, *rest):
+    if not steps.is_stored(store, config, **inputs):
         return None
     store_tag = hashlib.sha256(store.url.encode()).hexdigest()[:12]
-    return f"{config.stage}-{config.name}-{steps.step_digest(config, *rest)}-{store_tag}"
+    return f"{config.stage}-{config.name}-{steps.step_digest(config, **inputs)}-{store_tag}"
 
 
 def _stage_task(fn, name: str):
@@ -78,23 +79,8 @@ def _stage_task(fn, name: str):
     )
 
 
-enumerate_task = _stage_task(steps.enumerate_objects, "enumerate")
-segment_task = _stage_task(steps.segment_objects, "segment")
-inpaint_task = _stage_task(steps.inpaint_object, "inpaint")
-generate_task = _stage_task(steps.generate_shape, "generate")
-scale_task = _stage_task(steps.scale_shape, "scale")
-register_task = _stage_task(steps.register_shape, "register")
-select_task = _stage_task(steps.select_scene, "select")
-
-TASK_OF_STEP = {
-    steps.enumerate_objects: enumerate_task,
-    steps.segment_objects: segment_task,
-    steps.inpaint_object: inpaint_task,
-    steps.generate_shape: generate_task,
-    steps.scale_shape: scale_task,
-    steps.register_shape: register_task,
-    steps.select_scene: select_task,
-}
+STAGE_TASKS = {step.stage: _stage_task(step.run, step.stage) for step in steps.STEPS}
+"""One Prefect task per row of the step table, named by its stage."""
 
 
 class PrefectExecutor:
@@ -112,19 +98,20 @@ class PrefectExecutor:
     def submit(
         self,
         stage: str,
-        fn,
-        *args: Any,
+        fn: Callable[..., Any],
+        store: ArtifactStore,
+        config: BackendConfig,
+        *inputs: Any,
         label: str,
         budget: FrameBudget | None = None,
         object_index: int | None = None,
         seed: int | None = None,
     ):
-        config: BackendConfig = args[1]
         options: dict[str, Any] = {"task_run_name": f"{stage}-{label}", **self._retry}
         tags = stage_tags(config)
         if tags:
             options["tags"] = tags
-        future = TASK_OF_STEP[fn].with_options(**options).submit(*args, budget=budget)
+        future = STAGE_TASKS[stage].with_options(**options).submit(store, config, *inputs, budget=budget)
         self._submitted.append(future)
         return future
 
@@ -195,18 +182,19 @@ class MeteredExecutor(InProcessExecutor):
         self,
         stage: str,
         fn: Callable[..., Any],
-        *args: Any,
+        store: ArtifactStore,
+        config: BackendConfig,
+        *inputs: Any,
         label: str,
         budget: FrameBudget | None = None,
         object_index: int | None = None,
         seed: int | None = None,
     ) -> Any:
-        store, config, *rest = args
         where = {"label": label, "budget": budget, "object_index": object_index, "seed": seed}
-        if not config.uses_gpu() or steps.is_stored(store, config, *rest):  # a stored result needs no GPU
-            return super().submit(stage, fn, *args, **where)
+        if not config.uses_gpu() or steps.is_stored(store, config, *inputs):  # a stored result needs no GPU
+            return super().submit(stage, fn, store, config, *inputs, **where)
         if budget is not None:
             with failing_as(stage):
                 budget.check(stage)  # before waiting for a GPU slot, which may take long
         with self._slot():
-            return super().submit(stage, fn, *args, **where)
+            return super().submit(stage, fn, store, config, *inputs, **where)

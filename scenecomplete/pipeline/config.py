@@ -37,7 +37,8 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 from scenecomplete.datasets.limits import FrameLimits
 from scenecomplete.errors import ConfigError
 from scenecomplete.geometry.depth_filter import DepthFilterParams
-from scenecomplete.stages.registry import STAGES, BackendConfig, backend_config_class, load_backend_config
+from scenecomplete.pipeline.steps import STAGES
+from scenecomplete.stages.registry import BackendConfig, backend_config_class, load_backend_config
 
 PROFILES: dict[str, dict[str, Any]] = {
     # CPU, no downloaded weights: runs anywhere, the default.

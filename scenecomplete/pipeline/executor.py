@@ -56,14 +56,17 @@ class Executor(Protocol):
         self,
         stage: str,
         fn: Callable[..., Any],
-        *args: Any,
+        store: Any,
+        config: Any,
+        *inputs: Any,
         label: str,
         budget: FrameBudget | None = None,
         object_index: int | None = None,
         seed: int | None = None,
     ) -> Any:
-        """Run ``fn(*args, budget=budget)`` as the step ``stage``; ``label`` names the work (scene,
-        object, seed) for people, ``object_index`` and ``seed`` for a failure record."""
+        """Run ``fn(store, config, *inputs, budget=budget)`` as the step ``stage`` (a row of the
+        step table); ``label`` names the work (scene, object, seed) for people, ``object_index``
+        and ``seed`` for a failure record."""
 
     def result(self, handle: Any) -> Any:
         """Wait for a handle and return its value (re-raising the step's exception)."""
@@ -94,7 +97,9 @@ class InProcessExecutor:
         self,
         stage: str,
         fn: Callable[..., Any],
-        *args: Any,
+        store: Any,
+        config: Any,
+        *inputs: Any,
         label: str,
         budget: FrameBudget | None = None,
         object_index: int | None = None,
@@ -103,7 +108,7 @@ class InProcessExecutor:
         def run() -> Any:
             try:
                 # An input's exception passes through here already tagged with its own step.
-                return fn(*(_resolve(a) for a in args), budget=budget)
+                return fn(store, config, *(_resolve(a) for a in inputs), budget=budget)
             except Exception as error:
                 note_step(error, stage, object_index, seed)
                 raise

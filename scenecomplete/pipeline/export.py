@@ -25,7 +25,6 @@ from scenecomplete.model import (
 )
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.results import RegisterResult, SegmentResult, SelectResult
-from scenecomplete.stages.registry import STAGES
 from scenecomplete.storage import ArtifactStore
 
 # Distinct colours for the preview and scene.glb, one per object (tab10).
@@ -46,7 +45,7 @@ def stage_provenance(config: PipelineConfig) -> dict[str, Provenance]:
             version=config.stage(stage).key_version(),
             params=config.stage(stage).key_params(),
         )
-        for stage in STAGES
+        for stage in config.stages
     }
 
 

@@ -24,7 +24,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 from pydantic import BaseModel
@@ -33,7 +33,6 @@ from scenecomplete.errors import ArtifactCorrupted, ArtifactNotFound, InputError
 from scenecomplete.geometry.depth_filter import DEPTH_FILTER_VERSION, filter_depth
 from scenecomplete.model import ArtifactRef, FrameRef, ObjectMask, Pose, Provenance, RGBDFrame
 from scenecomplete.pipeline.budget import FrameBudget
-from scenecomplete.pipeline.config import IngestConfig
 from scenecomplete.pipeline.results import (
     EnumerateResult,
     GenerateResult,
@@ -44,11 +43,16 @@ from scenecomplete.pipeline.results import (
     SelectResult,
     StepResult,
 )
+from scenecomplete.pipeline.table import DigestKey, FrameKey, IndexKey, Step
 from scenecomplete.stages.contracts import AmodalView, Candidate, GeneratedShape, GenerationInput, Registration, SceneContext
 from scenecomplete.stages.registry import BackendConfig
 from scenecomplete.stages.shared import bounding_box, lift_mask
-from scenecomplete.storage import ArtifactStore, artifact_digest, artifact_key, canonical_json, sha256_bytes
+from scenecomplete.storage import ArtifactStore, artifact_digest, artifact_key, sha256_bytes
 from scenecomplete.storage.codecs import encode_npy, encode_png
+
+if TYPE_CHECKING:
+    # Only for the annotation: the configuration reads the stage names from this module.
+    from scenecomplete.pipeline.config import IngestConfig
 
 ResultT = TypeVar("ResultT", bound=StepResult)
 
@@ -83,39 +87,13 @@ def backend(config: BackendConfig) -> Any:
 # ---------------------------------------------------------------------------- caching core
 
 
-def _identity(stage: str, args: Sequence[Any]) -> tuple[list[str], int | None]:
-    """The content hashes a stage's computation depends on, and its seed, from the step's arguments."""
-    if stage == "enumerate":
-        (frame_ref,) = args
-        return _segmentation_inputs(frame_ref), None
-    if stage == "segment":
-        frame_ref, enumerated = args
-        return [*_segmentation_inputs(frame_ref), enumerated.digest], None
-    if stage == "inpaint":
-        frame_ref, segmentation, object_index, seed = args
-        return [*_frame_inputs(frame_ref), segmentation.digest, f"object:{object_index}"], seed
-    if stage == "generate":
-        _, _, inpainted = args
-        return [inpainted.digest], inpainted.seed
-    if stage == "scale":
-        generated = args[-1]
-        return [generated.digest], generated.seed
-    if stage == "register":
-        scaled = args[-1]
-        return [scaled.digest], scaled.seed
-    if stage == "select":
-        frame_ref, segmentation, registered = args
-        ordered = sorted(registered, key=lambda r: (r.object_index, r.seed))
-        return [*_frame_inputs(frame_ref), segmentation.digest, *(r.digest for r in ordered)], None
-    raise ValueError(f"unknown stage {stage!r}")
-
-
-def step_digest(config: BackendConfig, *args: Any) -> str:
+def step_digest(config: BackendConfig, *args: Any, **named: Any) -> str:
     """The artifact digest of a step call: the step's cache key, in and out of Prefect.
 
-    ``args`` are the step's arguments after ``store`` and ``config``.
+    ``args`` and ``named`` are the step's inputs after ``store`` and ``config``; its row in
+    :data:`STEPS` says which of them enter the digest.
     """
-    inputs, seed = _identity(config.stage, args)
+    inputs, seed = STEP_OF[config.stage].identity(STEP_OF[config.stage].bind(args, named))
     return artifact_digest(
         stage=config.stage,
         backend=config.name,
@@ -126,19 +104,15 @@ def step_digest(config: BackendConfig, *args: Any) -> str:
     )
 
 
-def result_key(config: BackendConfig, *args: Any) -> str:
-    """Where a step call's ``result.json`` lives (``args`` as for :func:`step_digest`)."""
-    return artifact_key(config.stage, config.name, step_digest(config, *args), "result.json")
+def result_key(config: BackendConfig, *args: Any, **named: Any) -> str:
+    """Where a step call's ``result.json`` lives (inputs as for :func:`step_digest`)."""
+    return artifact_key(config.stage, config.name, step_digest(config, *args, **named), "result.json")
 
 
-def is_stored(store: ArtifactStore, config: BackendConfig, *args: Any) -> bool:
+def is_stored(store: ArtifactStore, config: BackendConfig, *args: Any, **named: Any) -> bool:
     """True when the store holds this step call's result and it checks out (running the step
     would only read it); a damaged one is recomputed, so it counts as not stored."""
-    result_types = {
-        "enumerate": EnumerateResult, "segment": SegmentResult, "inpaint": InpaintResult, "generate": GenerateResult,
-        "scale": ScaleResult, "register": RegisterResult, "select": SelectResult,
-    }
-    stored, _ = read_result(store, result_key(config, *args), result_types[config.stage])
+    stored, _ = read_result(store, result_key(config, *args, **named), STEP_OF[config.stage].result)
     return stored is not None
 
 
@@ -286,22 +260,6 @@ def load_frame(store: ArtifactStore, ref: FrameRef, *, as_read: bool = False) ->
     if depth_ref is not ref.depth:
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
     return RGBDFrame(ref.scene_id, _read(store, ref.rgb, "image"), depth, ref.intrinsics, source=ref.source)
-
-
-def _segmentation_inputs(ref: FrameRef) -> list[str]:
-    """What enumerate and segment depend on. They read the depth as read: the mixed pixels the
-    ingest filter removes lie exactly on the boundaries between surfaces, and to a segmenter
-    they are the depth jump that tells two touching objects apart; without them the two meet
-    across a gap with no edge. The stages that lift masks to points read the filtered depth."""
-    inputs = _frame_inputs(ref)
-    return inputs if ref.raw_depth is None else [*inputs, f"segmentation-depth:{ref.raw_depth.sha256}"]
-
-
-def _frame_inputs(ref: FrameRef) -> list[str]:
-    inputs = [ref.rgb.sha256, ref.depth.sha256, ref.intrinsics.model_dump_json()]
-    # The filter by name, version and parameters, not only through the depth it left: a frame
-    # ingested without a filter keeps the keys it had before filters existed.
-    return inputs if ref.ingest is None else [*inputs, f"ingest:{canonical_json(ref.ingest)}"]
 
 
 def load_context(store: ArtifactStore, frame_ref: FrameRef, segmentation: SegmentResult) -> SceneContext:
@@ -557,3 +515,29 @@ def select_scene(
         )
 
     return _run_cached(store, config, (frame_ref, segmentation, registered), SelectResult, compute, budget)
+
+
+# ---------------------------------------------------------------------------- the step table
+
+STEPS: tuple[Step, ...] = (
+    Step("enumerate", enumerate_objects, EnumerateResult, "enumerated", ("frame_ref",),
+         key=(FrameKey("frame_ref", as_read=True),)),
+    Step("segment", segment_objects, SegmentResult, "segmentation", ("frame_ref", "enumerated"),
+         key=(FrameKey("frame_ref", as_read=True), DigestKey("enumerated"))),
+    Step("inpaint", inpaint_object, InpaintResult, "inpainted", ("frame_ref", "segmentation", "object_index", "seed"),
+         key=(FrameKey("frame_ref"), DigestKey("segmentation"), IndexKey("object_index", "object")),
+         seed="seed", per="hypothesis"),
+    Step("generate", generate_shape, GenerateResult, "generated", ("frame_ref", "segmentation", "inpainted"),
+         key=(DigestKey("inpainted"),), seed="inpainted", per="hypothesis"),
+    Step("scale", scale_shape, ScaleResult, "scaled", ("frame_ref", "segmentation", "inpainted", "generated"),
+         key=(DigestKey("generated"),), seed="generated", per="hypothesis"),
+    Step("register", register_shape, RegisterResult, "registered",
+         ("frame_ref", "segmentation", "inpainted", "generated", "scaled"),
+         key=(DigestKey("scaled"),), seed="scaled", per="hypothesis"),
+    Step("select", select_scene, SelectResult, "selection", ("frame_ref", "segmentation", "registered"),
+         key=(FrameKey("frame_ref"), DigestKey("segmentation"), DigestKey("registered"))),
+)  # fmt: skip
+"""The pipeline, in order: the scene graph, cache keys, tasks and counts all read it."""
+
+STAGES = tuple(step.stage for step in STEPS)
+STEP_OF = {step.stage: step for step in STEPS}

@@ -16,7 +16,6 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from scenecomplete.errors import ConfigError
 
-STAGES = ("enumerate", "segment", "inpaint", "generate", "scale", "register", "select")
 ENTRY_POINT_GROUP = "scenecomplete.backends"
 
 
@@ -60,12 +59,13 @@ class BackendConfig(BaseModel):
 
 
 def backend_names() -> dict[str, list[str]]:
-    """Registered backend names per stage (nothing is imported)."""
-    found: dict[str, list[str]] = {stage: [] for stage in STAGES}
+    """Registered backend names per stage (nothing is imported). The stages themselves are the
+    pipeline's (``pipeline.steps.STAGES``); a plugin may register backends for any of them."""
+    found: dict[str, list[str]] = {}
     for entry in entry_points(group=ENTRY_POINT_GROUP):
         stage, _, name = entry.name.partition(".")
-        if stage in found and name:
-            found[stage].append(name)
+        if name:
+            found.setdefault(stage, []).append(name)
     return {stage: sorted(names) for stage, names in found.items()}
 
 
@@ -79,15 +79,8 @@ def backend_config_class(stage: str, name: str) -> type[BackendConfig]:
     raise ConfigError(f"unknown {stage} backend {name!r} (known: {known})")
 
 
-def available_backends() -> dict[str, dict[str, type[BackendConfig]]]:
-    """Every registered backend config, imported (for listings and docs)."""
-    return {stage: {name: backend_config_class(stage, name) for name in names} for stage, names in backend_names().items()}
-
-
 def load_backend_config(stage: str, spec: str | dict[str, Any] | BackendConfig) -> BackendConfig:
     """A config from a name (``"geometric"``), a mapping (``{"backend": "geometric", ...}``) or a config."""
-    if stage not in STAGES:
-        raise ConfigError(f"unknown stage {stage!r} (stages: {', '.join(STAGES)})")
     if isinstance(spec, BackendConfig):
         if spec.stage != stage:
             raise ConfigError(f"a {spec.stage} backend ({spec.name}) cannot run the {stage} stage")
@@ -97,7 +90,7 @@ def load_backend_config(stage: str, spec: str | dict[str, Any] | BackendConfig) 
     fields = dict(spec)
     name = fields.pop("backend", None)
     if not isinstance(name, str):
-        raise ConfigError(f"the {stage} stage needs a backend name (known: {', '.join(backend_names()[stage])})")
+        raise ConfigError(f"the {stage} stage needs a backend name (known: {', '.join(backend_names().get(stage, []))})")
     config_class = backend_config_class(stage, name)
     try:
         return config_class(**fields)

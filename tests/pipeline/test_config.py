@@ -6,7 +6,8 @@ import pytest
 
 from scenecomplete.errors import ConfigError
 from scenecomplete.pipeline.config import PROFILES, PipelineConfig, load_pipeline_config
-from scenecomplete.stages import STAGES, backend_names
+from scenecomplete.pipeline.steps import STAGES
+from scenecomplete.stages import backend_names
 
 
 def test_classical_profile_is_complete_and_round_trips():
@@ -21,7 +22,7 @@ def test_every_profile_names_registered_backends():
     for profile, tree in PROFILES.items():
         for stage in STAGES:
             name = tree[stage]["backend"]
-            assert name in names[stage], f"profile {profile}: {stage} backend {name} is not registered"
+            assert name in names.get(stage, []), f"profile {profile}: {stage} backend {name} is not registered"
 
 
 def test_overrides_and_yaml(tmp_path):
