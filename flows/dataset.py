@@ -38,7 +38,7 @@ from scenecomplete.model import SceneFailure, SceneManifest, SceneStatus
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.dataset import failure_line, failure_reason, run_scenes, store_recorder
 from scenecomplete.pipeline.export import stage_provenance
-from scenecomplete.pipeline.steps import STAGES, STEPS
+from scenecomplete.pipeline import steps
 from scenecomplete.pipeline.table import calls_per_scene
 from scenecomplete.storage import ArtifactStore
 from tasks.retry import retry_options
@@ -201,7 +201,7 @@ def run_dataset(
         outcomes[scene_id] = outcomes[scene_id].model_copy(update={"changed": changed.get(scene_id, [])})
 
     ordered = [outcomes[s] for s in wanted]
-    stages = {stage: StageCount() for stage in STAGES}
+    stages = {stage: StageCount() for stage in steps.stage_names()}
     for outcome in ordered:
         for stage, count in outcome.stages.items():
             stages[stage] = stages[stage] + count
@@ -230,7 +230,7 @@ def is_up_to_date(manifest: SceneManifest | None, config: PipelineConfig) -> boo
 def changed_stages(manifest: SceneManifest, config: PipelineConfig) -> list[str]:
     """Stages whose backend, version or parameters differ between a committed manifest and ``config``."""
     wanted = stage_provenance(config)
-    return [stage for stage in STAGES if manifest.stages.get(stage) != wanted[stage]]
+    return [stage for stage in steps.stage_names() if manifest.stages.get(stage) != wanted[stage]]
 
 
 def stage_counts(manifest: SceneManifest, computed: bool = True) -> dict[str, StageCount]:
@@ -238,7 +238,7 @@ def stage_counts(manifest: SceneManifest, computed: bool = True) -> dict[str, St
 
     ``computed=False`` (a scene skipped as up to date) counts the calls with none computed.
     """
-    totals = calls_per_scene(STEPS, sum(len(placed.hypotheses) for placed in manifest.objects))
+    totals = calls_per_scene(steps.STEPS, sum(len(placed.hypotheses) for placed in manifest.objects))
     timings = {t.stage: t for t in manifest.timings} if computed else {}
     return {
         stage: StageCount(
@@ -246,7 +246,7 @@ def stage_counts(manifest: SceneManifest, computed: bool = True) -> dict[str, St
             total=totals[stage],
             seconds=timings[stage].seconds if stage in timings else 0.0,
         )
-        for stage in STAGES
+        for stage in steps.stage_names()
         if totals[stage] or stage in timings
     }
 
@@ -370,7 +370,7 @@ def _row(outcome: SceneOutcome, extra: Mapping[str, Any]) -> dict[str, Any]:
         "status": outcome.status,
         "objects": outcome.objects,
         "seconds": round(outcome.seconds, 2),
-        **{f"{s}_s": round(outcome.stages.get(s, StageCount()).seconds, 2) for s in STAGES},
+        **{f"{s}_s": round(outcome.stages.get(s, StageCount()).seconds, 2) for s in steps.stage_names()},
         "computed": computed or "-",
         **extra,
         "preview": outcome.preview,

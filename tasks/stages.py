@@ -22,6 +22,7 @@ No limit of that name means no metering (nothing waits).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from collections.abc import Callable, Iterator, Mapping
@@ -79,8 +80,10 @@ def _stage_task(fn, name: str):
     )
 
 
-STAGE_TASKS = {step.stage: _stage_task(step.run, step.stage) for step in steps.STEPS}
-"""One Prefect task per row of the step table, named by its stage."""
+@functools.cache
+def stage_task(stage: str, run: Callable[..., StepResult]):
+    """The Prefect task of a row of the step table (one per stage, made once)."""
+    return _stage_task(run, stage)
 
 
 class PrefectExecutor:
@@ -111,7 +114,7 @@ class PrefectExecutor:
         tags = stage_tags(config)
         if tags:
             options["tags"] = tags
-        future = STAGE_TASKS[stage].with_options(**options).submit(store, config, *inputs, budget=budget)
+        future = stage_task(stage, fn).with_options(**options).submit(store, config, *inputs, budget=budget)
         self._submitted.append(future)
         return future
 

@@ -37,12 +37,12 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 from scenecomplete.datasets.limits import FrameLimits
 from scenecomplete.errors import ConfigError
 from scenecomplete.geometry.depth_filter import DepthFilterParams
-from scenecomplete.pipeline.steps import STAGES
+from scenecomplete.pipeline.steps import stage_names
 from scenecomplete.stages.registry import BackendConfig, backend_config_class, load_backend_config
 
 PROFILES: dict[str, dict[str, Any]] = {
     # CPU, no downloaded weights: runs anywhere, the default.
-    "classical": {stage: {"backend": "classical"} for stage in STAGES},
+    "classical": {stage: {"backend": "classical"} for stage in stage_names()},
     # The paper's models (GPU, local weights); missing packages or weights are a clear error.
     "foundation": {
         "enumerate": {"backend": "vlm"},
@@ -94,11 +94,11 @@ class PipelineConfig(BaseModel):
     def _load(cls, value: Any) -> dict[str, BackendConfig]:
         if not isinstance(value, Mapping):
             raise ValueError("stages must map stage names to backend configs")
-        missing = [stage for stage in STAGES if stage not in value]
-        unknown = [stage for stage in value if stage not in STAGES]
+        missing = [stage for stage in stage_names() if stage not in value]
+        unknown = [stage for stage in value if stage not in stage_names()]
         if missing or unknown:
             raise ValueError(f"stages missing: {missing}, unknown: {unknown}")
-        return {stage: load_backend_config(stage, value[stage]) for stage in STAGES}
+        return {stage: load_backend_config(stage, value[stage]) for stage in stage_names()}
 
     @model_validator(mode="after")
     def _shared_sections_agree(self) -> "PipelineConfig":
@@ -179,9 +179,9 @@ def load_pipeline_config(
 
 def _apply(tree: dict[str, Any], update: Mapping[str, Any], source: str) -> None:
     """Merge one layer (a profile, a YAML document, one override) into ``tree``, checking its keys."""
-    update = {key: _stage_section(key, value, source) if key in STAGES else value for key, value in update.items()}
+    update = {key: _stage_section(key, value, source) if key in stage_names() else value for key, value in update.items()}
     for key, value in update.items():
-        if key in STAGES and value.get("backend", tree.get(key, {}).get("backend")) != tree.get(key, {}).get("backend"):
+        if key in stage_names() and value.get("backend", tree.get(key, {}).get("backend")) != tree.get(key, {}).get("backend"):
             tree[key] = copy.deepcopy(value)  # another backend: its own defaults, not the last one's fields
         elif isinstance(value, Mapping) and isinstance(tree.get(key), dict):
             _merge(tree[key], value)
@@ -205,7 +205,7 @@ def _stage_section(stage: str, value: Any, source: str) -> dict[str, Any]:
 
 def _backend_classes(tree: Mapping[str, Any]) -> dict[str, type[BackendConfig]]:
     classes = {}
-    for stage in STAGES:
+    for stage in stage_names():
         if stage in tree:
             name = tree[stage].get("backend")
             if not isinstance(name, str):
@@ -249,9 +249,9 @@ def _hoist_shared(tree: dict[str, Any], update: Mapping[str, Any], classes: Mapp
 
 def _check_keys(update: Mapping[str, Any], classes: Mapping[str, type[BackendConfig]], source: str) -> None:
     shared = _shared_models(classes)
-    valid = [*SETTINGS, *shared, *STAGES]
+    valid = [*SETTINGS, *shared, *stage_names()]
     for key, value in update.items():
-        if key in STAGES:
+        if key in stage_names():
             config_class = classes[key]
             extra = {section: shared[section] for section in config_class.shared}
             _check_model(value, config_class, key, source, allowed=("backend",), models=extra)
@@ -315,8 +315,8 @@ def _build(tree: Mapping[str, Any], profile: str) -> PipelineConfig:
     classes = _backend_classes(tree)
     shared = _shared_models(classes)
     for section in tree:
-        if section not in STAGES and section not in SETTINGS and section not in shared:
-            readers = ", ".join(f"{stage}: {tree[stage]['backend']}" for stage in STAGES)
+        if section not in stage_names() and section not in SETTINGS and section not in shared:
+            readers = ", ".join(f"{stage}: {tree[stage]['backend']}" for stage in stage_names())
             raise ConfigError(f"{section!r} is set, but no backend of this pipeline reads it ({readers})")
     sections = {}
     for section, model in shared.items():
@@ -325,7 +325,7 @@ def _build(tree: Mapping[str, Any], profile: str) -> PipelineConfig:
         except ValidationError as error:
             raise ConfigError(f"invalid pipeline configuration: {_reasons(error, section)}") from error
     stages = {
-        stage: {**tree[stage], **{section: sections[section] for section in classes[stage].shared}} for stage in STAGES
+        stage: {**tree[stage], **{section: sections[section] for section in classes[stage].shared}} for stage in stage_names()
     }
     try:
         return PipelineConfig(
@@ -340,7 +340,7 @@ def _build(tree: Mapping[str, Any], profile: str) -> PipelineConfig:
 def _differs(tree: Mapping[str, Any], profile: str) -> bool:
     """Whether any stage runs another backend than the profile names (other parameters do not count)."""
     base = PROFILES[profile]
-    return any(tree[stage]["backend"] != base[stage]["backend"] for stage in STAGES)
+    return any(tree[stage]["backend"] != base[stage]["backend"] for stage in stage_names())
 
 
 def _reasons(error: ValidationError, section: str = "") -> str:

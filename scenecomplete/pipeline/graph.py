@@ -171,13 +171,11 @@ def _check_object_count(scene: str, segmentation: SegmentResult, config: Pipelin
 
 def _timings(results: list[StepResult]) -> list[StageTiming]:
     """Compute time per stage, summed over objects and seeds; results read from the store cost 0."""
+    stage_of_result = {step.result: step.stage for step in steps.STEPS}
     seconds: dict[str, float] = {}
     calls: dict[str, int] = {}
     for result in results:
-        stage = _STAGE_OF_RESULT[type(result)]
+        stage = stage_of_result[type(result)]
         seconds[stage] = seconds.get(stage, 0.0) + (result.seconds if result.computed else 0.0)
         calls[stage] = calls.get(stage, 0) + int(result.computed)
     return [StageTiming(stage=stage, seconds=seconds[stage], calls=calls[stage]) for stage in seconds]
-
-
-_STAGE_OF_RESULT = {step.result: step.stage for step in steps.STEPS}

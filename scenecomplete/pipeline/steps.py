@@ -93,7 +93,8 @@ def step_digest(config: BackendConfig, *args: Any, **named: Any) -> str:
     ``args`` and ``named`` are the step's inputs after ``store`` and ``config``; its row in
     :data:`STEPS` says which of them enter the digest.
     """
-    inputs, seed = STEP_OF[config.stage].identity(STEP_OF[config.stage].bind(args, named))
+    step = step_of(config.stage)
+    inputs, seed = step.identity(step.bind(args, named))
     return artifact_digest(
         stage=config.stage,
         backend=config.name,
@@ -112,7 +113,7 @@ def result_key(config: BackendConfig, *args: Any, **named: Any) -> str:
 def is_stored(store: ArtifactStore, config: BackendConfig, *args: Any, **named: Any) -> bool:
     """True when the store holds this step call's result and it checks out (running the step
     would only read it); a damaged one is recomputed, so it counts as not stored."""
-    stored, _ = read_result(store, result_key(config, *args, **named), STEP_OF[config.stage].result)
+    stored, _ = read_result(store, result_key(config, *args, **named), step_of(config.stage).result)
     return stored is not None
 
 
@@ -162,7 +163,7 @@ def read_result(store: ArtifactStore, key: str, result_type: type[ResultT]) -> t
     return result.model_copy(update={"checksum": ""}), ""
 
 
-def _run_cached(
+def run_cached(
     store: ArtifactStore,
     config: BackendConfig,
     args: Sequence[Any],
@@ -170,6 +171,9 @@ def _run_cached(
     compute: Callable[[str, Callable[[str], str]], ResultT],
     budget: FrameBudget | None,
 ) -> ResultT:
+    """What every step does around its computation: the stored result if it checks out, else
+    ``compute(digest, key)`` (``key(name)`` is where the step's artifact ``name`` goes), its cost
+    measured and its ``result.json`` written last. ``args`` are the step's inputs."""
     digest = step_digest(config, *args)
     result_key = artifact_key(config.stage, config.name, digest, "result.json")
     stored, problem = read_result(store, result_key, result_type)
@@ -298,7 +302,7 @@ def enumerate_objects(
         prompts = backend(config).enumerate(load_frame(store, frame_ref, as_read=True))
         return EnumerateResult(digest=digest, prompts=tuple(prompts))
 
-    return _run_cached(store, config, (frame_ref,), EnumerateResult, compute, budget)
+    return run_cached(store, config, (frame_ref,), EnumerateResult, compute, budget)
 
 
 def segment_objects(
@@ -329,7 +333,7 @@ def segment_objects(
         plane = None if segmentation.table_plane is None else tuple(float(v) for v in segmentation.table_plane)
         return SegmentResult(digest=digest, masks=tuple(masks), table_plane=plane, message=segmentation.message)
 
-    return _run_cached(store, config, (frame_ref, enumerated), SegmentResult, compute, budget)
+    return run_cached(store, config, (frame_ref, enumerated), SegmentResult, compute, budget)
 
 
 def inpaint_object(
@@ -356,7 +360,7 @@ def inpaint_object(
             crop=tuple(int(v) for v in view.crop),
         )
 
-    return _run_cached(store, config, (frame_ref, segmentation, object_index, seed), InpaintResult, compute, budget)
+    return run_cached(store, config, (frame_ref, segmentation, object_index, seed), InpaintResult, compute, budget)
 
 
 def generate_shape(
@@ -384,7 +388,7 @@ def generate_shape(
             metric=shape.metric,
         )
 
-    return _run_cached(store, config, (frame_ref, segmentation, inpainted), GenerateResult, compute, budget)
+    return run_cached(store, config, (frame_ref, segmentation, inpainted), GenerateResult, compute, budget)
 
 
 def _shape(store: ArtifactStore, generated: GenerateResult) -> GeneratedShape:
@@ -415,7 +419,7 @@ def scale_shape(
             raise ValueError(f"{config.name} scale backend returned an invalid scale {factor}")
         return ScaleResult(digest=digest, object_index=generated.object_index, seed=generated.seed, scale=factor)
 
-    return _run_cached(store, config, (frame_ref, segmentation, inpainted, generated), ScaleResult, compute, budget)
+    return run_cached(store, config, (frame_ref, segmentation, inpainted, generated), ScaleResult, compute, budget)
 
 
 def register_shape(
@@ -457,7 +461,7 @@ def register_shape(
             watertight=bool(mesh.is_watertight),
         )
 
-    return _run_cached(store, config, (frame_ref, segmentation, inpainted, generated, scaled), RegisterResult, compute, budget)
+    return run_cached(store, config, (frame_ref, segmentation, inpainted, generated, scaled), RegisterResult, compute, budget)
 
 
 def initial_pose(generated: GenerateResult, metric_mesh: Any, points: np.ndarray) -> Pose:
@@ -514,7 +518,7 @@ def select_scene(
             terms={f"{o}/{h}": {k: float(v) for k, v in t.items()} for (o, h), t in selection.terms.items()},
         )
 
-    return _run_cached(store, config, (frame_ref, segmentation, registered), SelectResult, compute, budget)
+    return run_cached(store, config, (frame_ref, segmentation, registered), SelectResult, compute, budget)
 
 
 # ---------------------------------------------------------------------------- the step table
@@ -539,5 +543,16 @@ STEPS: tuple[Step, ...] = (
 )  # fmt: skip
 """The pipeline, in order: the scene graph, cache keys, tasks and counts all read it."""
 
-STAGES = tuple(step.stage for step in STEPS)
-STEP_OF = {step.stage: step for step in STEPS}
+
+
+def stage_names() -> tuple[str, ...]:
+    """The stages, in the table's order (read at call time, so a row added to the table counts)."""
+    return tuple(step.stage for step in STEPS)
+
+
+def step_of(stage: str) -> Step:
+    """The table's row of a stage."""
+    for step in STEPS:
+        if step.stage == stage:
+            return step
+    raise KeyError(f"no step of the pipeline runs the {stage!r} stage (stages: {', '.join(stage_names())})")

@@ -60,7 +60,7 @@ class BackendConfig(BaseModel):
 
 def backend_names() -> dict[str, list[str]]:
     """Registered backend names per stage (nothing is imported). The stages themselves are the
-    pipeline's (``pipeline.steps.STAGES``); a plugin may register backends for any of them."""
+    pipeline's (``pipeline.steps.stage_names()``); a plugin may register backends for any of them."""
     found: dict[str, list[str]] = {}
     for entry in entry_points(group=ENTRY_POINT_GROUP):
         stage, _, name = entry.name.partition(".")

@@ -6,21 +6,21 @@ import pytest
 
 from scenecomplete.errors import ConfigError
 from scenecomplete.pipeline.config import PROFILES, PipelineConfig, load_pipeline_config
-from scenecomplete.pipeline.steps import STAGES
+from scenecomplete.pipeline.steps import stage_names
 from scenecomplete.stages import backend_names
 
 
 def test_classical_profile_is_complete_and_round_trips():
     config = load_pipeline_config("classical", seeds=3)
     assert config.profile == "classical" and config.seeds == 3
-    assert all(config.stage(stage).name == "classical" for stage in STAGES)
+    assert all(config.stage(stage).name == "classical" for stage in stage_names())
     assert PipelineConfig.model_validate_json(config.model_dump_json()) == config
 
 
 def test_every_profile_names_registered_backends():
     names = backend_names()
     for profile, tree in PROFILES.items():
-        for stage in STAGES:
+        for stage in stage_names():
             name = tree[stage]["backend"]
             assert name in names.get(stage, []), f"profile {profile}: {stage} backend {name} is not registered"
 

@@ -4,12 +4,18 @@
 from __future__ import annotations
 
 import inspect
+import uuid
 
 import pytest
 
+from scenecomplete.model import SceneStatus
 from scenecomplete.pipeline import steps
 from scenecomplete.pipeline.config import PipelineConfig, load_pipeline_config
+from scenecomplete.pipeline.runner import reconstruct_frame
 from scenecomplete.pipeline.table import Step, calls_per_scene
+from scenecomplete.storage import ArtifactStore
+from tests.pipeline.simple_backends import SIMPLE, box_frame
+from tests.support.toy_stage import InspectConfig, with_inspect
 
 
 @pytest.mark.parametrize("step", steps.STEPS, ids=lambda s: s.stage)
@@ -33,9 +39,9 @@ def test_every_input_is_made_before_it_is_read():
 
 
 def test_the_stage_list_is_the_tables():
-    assert steps.STAGES == tuple(step.stage for step in steps.STEPS)
-    assert len(set(steps.STAGES)) == len(steps.STAGES)
-    assert list(PipelineConfig.model_validate_json(load_pipeline_config().model_dump_json()).stages) == list(steps.STAGES)
+    assert steps.stage_names() == tuple(step.stage for step in steps.STEPS)
+    assert len(set(steps.stage_names())) == len(steps.stage_names())
+    assert list(PipelineConfig.model_validate_json(load_pipeline_config().model_dump_json()).stages) == list(steps.stage_names())
 
 
 def test_calls_per_scene_follow_the_fan_out():
@@ -48,10 +54,27 @@ def test_calls_per_scene_follow_the_fan_out():
 
 
 def test_a_call_with_a_wrong_input_is_named():
-    step = steps.STEP_OF["generate"]
+    step = steps.step_of("generate")
     with pytest.raises(TypeError, match="missing \\['inpainted'\\]"):
         step.bind(("frame", "segmentation"), {})
     with pytest.raises(TypeError, match="takes 3 inputs"):
         step.bind((1, 2, 3, 4), {})
     assert isinstance(step, Step)
 
+
+
+def test_a_stage_added_as_one_row_runs_end_to_end_in_process(monkeypatch):
+    monkeypatch.setattr(steps, "STEPS", with_inspect(steps.STEPS))
+    config = PipelineConfig(
+        profile="custom", seeds=2, stages={**{s: make() for s, make in SIMPLE.items()}, "inspect": InspectConfig()}
+    )
+    store = ArtifactStore(f"memory://toy-{uuid.uuid4().hex}")
+    manifest = reconstruct_frame(box_frame(), config, store)
+    assert manifest.status is SceneStatus.COMPLETE and len(manifest.objects) == 2
+    calls = {t.stage: t.calls for t in manifest.timings}
+    assert calls["inspect"] == 4 and calls["register"] == 4  # two objects x two seeds
+    assert manifest.stages["inspect"].backend == "toy"
+    assert list(manifest.stages) == list(steps.stage_names())
+    # Stored and keyed like any step: a rerun computes nothing.
+    again = reconstruct_frame(box_frame(), config, store)
+    assert all(t.calls == 0 for t in again.timings)
