@@ -11,7 +11,7 @@ from scenecomplete.model import FrameRef, SceneManifest
 from scenecomplete.pipeline.config import IngestConfig, PipelineConfig
 from scenecomplete.pipeline.executor import failing_as
 from scenecomplete.pipeline.graph import reconstruct_scene
-from scenecomplete.pipeline.steps import ingest_frame
+from scenecomplete.pipeline.ingest import ingest_frame
 from scenecomplete.storage import ArtifactStore
 from tasks.retry import retry_options
 from tasks.stages import MeteredExecutor

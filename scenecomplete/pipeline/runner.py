@@ -8,7 +8,7 @@ from scenecomplete.model import RGBDFrame, SceneManifest
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.executor import InProcessExecutor, failing_as
 from scenecomplete.pipeline.graph import reconstruct_scene
-from scenecomplete.pipeline.steps import ingest_frame
+from scenecomplete.pipeline.ingest import ingest_frame
 from scenecomplete.storage import ArtifactStore
 
 

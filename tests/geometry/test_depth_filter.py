@@ -11,7 +11,8 @@ from scenecomplete.errors import InputError
 from scenecomplete.geometry.depth_filter import DepthFilterParams, filter_depth
 from scenecomplete.model import CameraIntrinsics, RGBDFrame
 from scenecomplete.pipeline.config import load_pipeline_config
-from scenecomplete.pipeline.steps import ingest_frame, step_digest
+from scenecomplete.pipeline.ingest import ingest_frame
+from scenecomplete.pipeline.steps import step_digest
 from scenecomplete.storage import ArtifactStore
 
 FX = 600.0
