@@ -78,20 +78,6 @@ def decode_npy(data: bytes, source: str = "<bytes>") -> np.ndarray:
         raise InputError(source, f"not a plain NPY array ({error})") from error
 
 
-def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **{k: np.asarray(v) for k, v in arrays.items()})
-    return buffer.getvalue()
-
-
-def decode_npz(data: bytes, source: str = "<bytes>") -> dict[str, np.ndarray]:
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as archive:
-            return {name: archive[name] for name in archive.files}
-    except ValueError as error:
-        raise InputError(source, f"not a plain NPZ archive ({error})") from error
-
-
 def encode_ply(mesh: "trimesh.Trimesh") -> bytes:
     return mesh.export(file_type="ply", encoding="binary")
 

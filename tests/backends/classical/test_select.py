@@ -18,7 +18,7 @@ from scenecomplete.backends.classical.select import (
 from scenecomplete.geometry.render import render_meshes
 from scenecomplete.geometry.transforms import look_at
 from scenecomplete.model import CameraIntrinsics, Pose, RGBDFrame
-from scenecomplete.stages.contracts import Candidate, Registration, SceneContext
+from scenecomplete.stages.contracts import Candidate, Registration, SceneContext, Selector
 from scenecomplete.stages.registry import load_backend_config
 
 CAMERA = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
@@ -209,7 +209,7 @@ def test_iterated_conditional_modes_agrees_with_exhaustive_search(occluded_pair)
 def test_backend_from_the_registry(box_on_table) -> None:
     scene, candidates, _ = box_on_table
     selector = load_backend_config("select", "classical").build()
-    assert isinstance(selector, ClassicalSelector)
+    assert isinstance(selector, ClassicalSelector) and isinstance(selector, Selector)
     expected = select_scene(scene.context, candidates, ClassicalSelectConfig())
     assert selector.select(scene.context, candidates).ranking == expected.ranking
 
