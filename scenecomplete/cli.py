@@ -122,7 +122,7 @@ def _parse_overrides(values: list[str]) -> dict[str, object]:
     for item in values:
         key, sep, raw = item.partition("=")
         if not sep:
-            raise typer.BadParameter(f"--set takes stage.field=value, got {item!r}")
+            raise typer.BadParameter(f"--set takes key=value (a dotted key at any depth: segment.duplicate_iou=0.4), got {item!r}")
         overrides[key.strip()] = yaml.safe_load(raw)
     return overrides
 
@@ -138,7 +138,7 @@ def run(
     layout: Annotated[Optional[str], typer.Option(help="Reader to use; detected if omitted.")] = None,
     config: Annotated[Optional[str], typer.Option(help="YAML file of per-stage backend settings.")] = None,
     set_: Annotated[Optional[list[str]], typer.Option(
-        "--set", help="Override one setting: stage.field=value, or a frame limit: frame_budget_s=600, max_objects=60."
+        "--set", help="Override one setting by its dotted key at any depth: segment.duplicate_iou=0.4, analysis.colour_merge=12, frame_budget_s=600 (docs/configuration.md)."
     )] = None,
     workers: Annotated[int, typer.Option(min=1, help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
 ) -> None:
@@ -295,7 +295,7 @@ def benchmark(
     limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
     workers: Annotated[int, typer.Option(min=1, help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
     split: Annotated[str, typer.Option(help="Generated set without --dataset: test (20 scenes) or dev (40, for tuning).")] = "test",
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one pipeline setting: stage.field=value.")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one pipeline setting by its dotted key: analysis.colour_merge=12.")] = None,
     appearance: Annotated[str, typer.Option(help="Generated set's objects: flat (one colour each) or printed (labels, text, caps).")] = "flat",
     camera: Annotated[str, typer.Option(help="Generated set's views: oblique, or varied (also top-down and table-edge views with the floor).")] = "oblique",
 ) -> None:
