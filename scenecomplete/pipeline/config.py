@@ -124,14 +124,6 @@ class PipelineConfig(BaseModel):
         """The backend config of one stage."""
         return self.stages[name]
 
-    def shared_sections(self) -> dict[str, Any]:
-        """Each shared section's value and the stages that read it: ``{"analysis": (params, ["enumerate", ...])}``."""
-        found: dict[str, Any] = {}
-        for stage, config in self.stages.items():
-            for section in config.shared:
-                found.setdefault(section, (getattr(config, section), []))[1].append(stage)
-        return found
-
 
 SETTINGS = tuple(name for name in PipelineConfig.model_fields if name not in ("profile", "stages"))
 """Top-level keys of the tree besides the stages and the shared sections."""

@@ -102,7 +102,7 @@ def test_the_tabletop_analysis_is_one_section_read_by_enumerate_and_segment():
         # Both stages' cache keys follow the one section; the stages downstream follow segment's.
         for stage in ("enumerate", "segment"):
             assert config.stage(stage).key_params() != default.stage(stage).key_params()
-        assert config.shared_sections()["analysis"][1] == ["enumerate", "segment"]
+        assert [stage for stage, c in config.stages.items() if "analysis" in c.shared] == ["enumerate", "segment"]
 
 
 def test_the_shared_analysis_keeps_the_keys_each_stage_had_alone():
