@@ -133,7 +133,8 @@ def run(
     input: Annotated[str, typer.Argument(help="A frame folder or dataset (any reader's layout), path or URL.")],
     out: Annotated[str, typer.Option("--out", help="Where results go: a path, file://, s3://bucket/prefix, ...")],
     profile: Annotated[str, typer.Option(help="Backend profile: classical (CPU, default) or foundation (GPU).")] = "classical",
-    seeds: Annotated[int, typer.Option(help="Hypotheses per object (seeds of inpaint and generate).")] = 4,
+    seeds: Annotated[Optional[int], typer.Option(
+        min=1, help="Hypotheses per object (seeds of inpaint and generate); default: the --config file's, else 4.")] = None,
     scene: Annotated[Optional[list[str]], typer.Option(help="Only these scene ids (repeatable).")] = None,
     layout: Annotated[Optional[str], typer.Option(help="Reader to use; detected if omitted.")] = None,
     config: Annotated[Optional[str], typer.Option(help="YAML file of per-stage backend settings.")] = None,
@@ -220,7 +221,7 @@ def run(
         raise typer.Exit(code=EXIT_FAILED_SCENES)
 
 
-def _pipeline_config(profile: str, seeds: int, settings: Optional[list[str]], config_file: Optional[str]):
+def _pipeline_config(profile: str, seeds: Optional[int], settings: Optional[list[str]], config_file: Optional[str]):
     """The pipeline of the command's options; a value of the wrong type is a configuration error."""
     from scenecomplete.errors import ConfigError
     from scenecomplete.pipeline.config import load_pipeline_config

@@ -211,3 +211,15 @@ def test_a_config_value_of_the_wrong_type_and_an_unknown_scene_are_one_line(tmp_
     assert result.exit_code == 2
     assert result.output.strip() == f"error: {dataset}: no scene 'nope' in this upstream dataset (1 scene(s); `scenecomplete inspect` lists them)"
     assert store.read_manifest("nope") is None
+
+
+def test_the_config_files_seeds_hold_unless_the_command_line_sets_them(tmp_path, plugins):
+    dataset = _frames(tmp_path / "frames", "a")
+    config = tmp_path / "pipeline.yaml"
+    config.write_text(SIMPLE_YAML + "seeds: 1\n")
+    for extra, expected in (([], 1), (["--seeds", "3"], 3)):
+        out = tmp_path / f"out{expected}"
+        result = runner.invoke(app, ["run", str(dataset), "--out", str(out), "--config", str(config), *extra])
+        assert result.exit_code == 0, result.output
+        manifest = ArtifactStore(str(out)).read_manifest("a")
+        assert {len(placed.hypotheses) for placed in manifest.objects} == {expected}
