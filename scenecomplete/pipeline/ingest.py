@@ -39,5 +39,7 @@ def ingest_frame(store: ArtifactStore, frame: RGBDFrame, ingest: IngestConfig) -
     if not (filtered > 0).any():
         raise InputError(frame.source or frame.scene_id, "the ingest depth filter removed every depth measurement")
     depth_bytes = encode_npy(filtered)
-    depth = store.put_bytes(artifact_key("ingest", "depth_filter", digest, "depth.npy"), depth_bytes, "application/x-npy")
+    depth_key = artifact_key("ingest", "depth_filter", digest, "depth.npy")
+    depth = store.put_bytes(depth_key, depth_bytes, "application/x-npy")
+    store.remove_stale_partials(depth_key.rsplit("/", 1)[0])  # where an ingest that was killed left its own
     return FrameRef(depth=depth, raw_depth=raw_ref, ingest=provenance, **common)

@@ -263,7 +263,9 @@ def test_a_step_killed_while_writing_leaves_no_temporary_file_after_its_rerun(tm
     register = next(k for k in store.list("artifacts/register") if k.endswith("/result.json"))
     store.delete(register)  # as if the run had been killed while it wrote this step
     killed_write(store.url, register.replace("result.json", "mesh.ply"))
-    assert len(partial_files(str(tmp_path))) == 1
+    [depth] = [k for k in store.list("artifacts/ingest") if k.endswith("/depth.npy")]
+    killed_write(store.url, depth)  # or while it ingested the frame
+    assert len(partial_files(str(tmp_path))) == 2
 
     second = _old_run(store)
     assert {t.stage: t.calls for t in second.timings}["register"] == 1
