@@ -24,7 +24,7 @@ class ClassicalEnumerateConfig(BackendConfig):
 
     stage: ClassVar[str] = "enumerate"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "4"
+    version: ClassVar[str] = "5"
     shared: ClassVar[tuple[str, ...]] = ("analysis",)
 
     analysis: TabletopParams = Field(

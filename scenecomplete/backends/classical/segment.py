@@ -42,7 +42,7 @@ class ClassicalSegmentConfig(BackendConfig):
 
     stage: ClassVar[str] = "segment"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "4"
+    version: ClassVar[str] = "5"
     shared: ClassVar[tuple[str, ...]] = ("analysis",)
 
     analysis: TabletopParams = Field(

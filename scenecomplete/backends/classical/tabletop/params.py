@@ -91,6 +91,11 @@ class TabletopParams(BaseModel):
         gt=0,
         description="Union solidity (area over convex hull) at which regions of any colour merge across a smooth boundary.",
     )
+    flat_contrast: float = Field(
+        default=5.0,
+        ge=0,
+        description="Colour distance from the table around it above which a flat region off the table's colour model is an object.",
+    )
     convex_merge_shared: float = Field(
         default=0.1,
         ge=0,

@@ -8,8 +8,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from scenecomplete.backends.classical.tabletop.cues import colour_edges
+from scenecomplete.backends.classical.tabletop.merge import colour_distance
 from scenecomplete.backends.classical.tabletop.params import TabletopParams, noise_sigma
 from scenecomplete.geometry.plane import fit_plane_ransac, plane_basis, signed_distance
 
@@ -167,8 +169,43 @@ def foreground_on_table(
     # antialiasing): they are the object's outline, not a flat object.
     outline = cv2.dilate(standing.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     flat = _open(over_table & at_table & unlike_table & ~outline, ~valid)
+    flat = _set_off(flat, at_table & ~unlike_table & ~outline, rgb_blur, params.flat_contrast)
     foreground = _open(standing, ~valid) | flat
     return foreground, at_table & ~flat, unlike_table, within_table
+
+
+# How far either side of a flat region's outline its contrast with the table is measured.
+_OUTLINE_PX = 3
+
+
+def _set_off(flat: np.ndarray, table: np.ndarray, rgb: np.ndarray, threshold: float) -> np.ndarray:
+    """``(H, W)`` bool: the connected parts of ``flat`` whose colour along their outline
+    differs from that of the ``table`` pixels just outside it (both ``(H, W)`` bool; 3 pixels
+    either side) by more than ``threshold`` (:func:`colour_distance`) in ``rgb``
+    (``(H, W, 3)``), and those with no table around them (inside an object).
+
+    The table's colour model is learnt next to what stands on it; a lighting gradient across a
+    mat, or its overexposed far end, drifts outside the model with no edge anywhere. A flat
+    object (a fork, a lid) has an outline: across it the colour changes.
+    """
+    labels, count = ndimage.label(flat, structure=np.ones((3, 3), bool))
+    if count == 0:
+        return flat
+    outside, (rows, cols) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+    outer = table & (outside <= _OUTLINE_PX)
+    inner = flat & (ndimage.distance_transform_edt(flat) <= _OUTLINE_PX)
+    pixels = rgb.astype(np.float64)
+
+    def mean_colour(label_of: np.ndarray, colours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        counts = np.bincount(label_of, minlength=count + 1)
+        sums = np.stack([np.bincount(label_of, weights=colours[:, c], minlength=count + 1) for c in range(3)], 1)
+        return sums / np.maximum(counts, 1)[:, None], counts
+
+    inside_colour, _ = mean_colour(labels[inner], pixels[inner])
+    outside_colour, ring = mean_colour(labels[rows[outer], cols[outer]], pixels[outer])
+    keep = (ring == 0) | (colour_distance(inside_colour, outside_colour) > threshold)
+    keep[0] = False
+    return keep[labels]
 
 
 def _depth_halo(surface: np.ndarray, candidates: np.ndarray, rgb: np.ndarray, params: TabletopParams) -> np.ndarray:
