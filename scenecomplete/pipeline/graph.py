@@ -99,8 +99,11 @@ def _reconstruct(
 
     if segmentation is None or hypotheses is None:
         raise RuntimeError("the step table has no per-hypothesis rows: nothing makes the scene's objects")
+    # The scene's export reads the segmentation, the last per-hypothesis row's results (the
+    # hypotheses it places) and the selection among them; rows that export does not read may
+    # come anywhere, and only add their work to the timings.
     results = [executor.result(own[chain[-1].output]) for own in hypotheses]
-    selection = executor.result(named[steps.STEPS[-1].output])
+    selection = executor.result(named["selection"])
     message = "" if segmentation.table_plane is not None else "no table plane found; reconstructed without table constraints"
     timings = _timings([executor.result(handle) for handle in submitted])
     with failing_as("export"):
