@@ -99,10 +99,9 @@ def _reconstruct(
 
     if segmentation is None or hypotheses is None:
         raise RuntimeError("the step table has no per-hypothesis rows: nothing makes the scene's objects")
-    # The scene's export reads the segmentation, the last per-hypothesis row's results (the
-    # hypotheses it places) and the selection among them; rows that export does not read may
-    # come anywhere, and only add their work to the timings.
-    results = [executor.result(own[chain[-1].output]) for own in hypotheses]
+    # The export reads three outputs by name: the segmentation, the registered hypotheses it
+    # places and the selection among them. Any other row only adds its work to the timings.
+    results = [executor.result(own["registered"]) for own in hypotheses]
     selection = executor.result(named["selection"])
     message = "" if segmentation.table_plane is not None else "no table plane found; reconstructed without table constraints"
     timings = _timings([executor.result(handle) for handle in submitted])
