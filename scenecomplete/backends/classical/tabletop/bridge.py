@@ -9,6 +9,7 @@ from scipy import ndimage
 
 from scenecomplete.backends.classical.tabletop.merge import colour_distance
 from scenecomplete.backends.classical.tabletop.params import TabletopParams
+from scenecomplete.geometry.union_find import UnionFind
 
 
 def bridge_occlusions(
@@ -49,13 +50,7 @@ def bridge_occlusions(
         across = (la != lb) & (la > 0) & (lb > 0)
         touching.update(zip(np.minimum(la[across], lb[across]).tolist(), np.maximum(la[across], lb[across]).tolist()))
 
-    parent = list(range(count + 1))
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
+    joined = UnionFind(count + 1)
 
     def distance_to(region: np.ndarray) -> np.ndarray:
         return cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, 5)
@@ -63,7 +58,7 @@ def bridge_occlusions(
     for a in range(1, count + 1):
         for b in range(a + 1, count + 1):
             box_a, box_b = boxes[a - 1], boxes[b - 1]
-            if box_a is None or box_b is None or (a, b) in touching or find(a) == find(b):
+            if box_a is None or box_b is None or (a, b) in touching or joined.same(a, b):
                 continue
             # The window where the two regions and the way between them lie.
             v0, v1 = min(box_a[0].start, box_b[0].start), max(box_a[0].stop, box_b[0].stop)
@@ -103,7 +98,7 @@ def bridge_occlusions(
             occluder = between & (local > 0) & local_valid
             if occluder.any() and np.median(points[window][occluder][:, 2]) > max(point_a[2], point_b[2]) + 0.005:
                 continue  # what lies between is behind them, so it cannot have cut one object in two
-            parent[find(b)] = find(a)
-    roots = np.array([find(i) for i in range(count + 1)])
+            joined.union(a, b)
+    roots = joined.roots()
     _, compact = np.unique(roots, return_inverse=True)
     return compact.astype(np.int32)[labels]

@@ -10,6 +10,7 @@ import numpy as np
 from scipy import ndimage
 
 from scenecomplete.backends.classical.tabletop.params import TabletopParams
+from scenecomplete.geometry.union_find import UnionFind
 
 
 def colour_distance(rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
@@ -157,16 +158,8 @@ def merge_regions(
         adjacency.setdefault(a, {})[b] = stats
         adjacency.setdefault(b, {})[a] = stats[[0, 1, 2, 4, 3]]
 
-    parent = np.arange(count + 1)
+    merged = UnionFind(count + 1)
     version = np.zeros(count + 1, np.int64)
-
-    def find(x: int) -> int:
-        root = x
-        while parent[root] != root:
-            root = parent[root]
-        while parent[x] != root:
-            parent[x], x = root, parent[x]
-        return root
 
     # Each region's convex hull (pixel coordinates), for the silhouette a merge would make.
     hulls: dict[int, np.ndarray] = {}
@@ -268,10 +261,10 @@ def merge_regions(
                 push(a, b)
     while heap:
         _, a, b, va, vb = heapq.heappop(heap)
-        if parent[a] != a or parent[b] != b or version[a] != va or version[b] != vb:
+        if not merged.is_root(a) or not merged.is_root(b) or version[a] != va or version[b] != vb:
             continue  # stale: one side merged or changed since this entry was pushed
         # Merge b into a: sum statistics, combine boundaries, re-score a's boundaries.
-        parent[b] = a
+        merged.union(a, b)
         hulls[a] = cv2.convexHull(np.concatenate([hulls[a], hulls.pop(b)])).reshape(-1, 2)
         area[a] += area[b]
         rgb_sum[a] += rgb_sum[b]
@@ -289,7 +282,7 @@ def merge_regions(
         for c in list(adjacency[a]):
             push(a, c)
 
-    roots = np.array([find(i) for i in range(count + 1)])
+    roots = merged.roots()
     _, compact = np.unique(roots, return_inverse=True)
     # Label 0 is its own root and the smallest, so it stays 0.
     return compact.astype(np.int32)[labels]
