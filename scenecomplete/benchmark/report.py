@@ -24,6 +24,12 @@ def _fmt(value: float, scale: float = 1.0, digits: int = 3) -> str:
     return "n/a" if value is None or not np.isfinite(value) else f"{value * scale:.{digits}f}"
 
 
+def _ratio(value: float | None) -> str:
+    """A ratio to the baseline, ``2.27x``; ``n/a`` where either side has no value."""
+    text = _fmt(value, 1, 2)
+    return text if text == "n/a" else f"{text}x"
+
+
 def write_report(out_dir: Path, summary: dict[str, Any], per_scene: list[dict[str, Any]]) -> Path:
     table = summary["methods"]
     lines = [
@@ -48,7 +54,7 @@ def write_report(out_dir: Path, summary: dict[str, Any], per_scene: list[dict[st
         lines += ["", "Ratios to PartialDecomp (paper: MIoU 2.9x, CD 0.49x, GC 0.31x):", "",
                   "| Method | MIoU | CD | GC |", "|---|---|---|---|"]
         for method, ratio in summary["ratios_vs_partial"].items():
-            lines.append(f"| {_label(method)} | {_fmt(ratio['miou'], 1, 2)}x | {_fmt(ratio['cd'], 1, 2)}x | {_fmt(ratio['gc'], 1, 2)}x |")
+            lines.append(f"| {_label(method)} | {_ratio(ratio['miou'])} | {_ratio(ratio['cd'])} | {_ratio(ratio['gc'])} |")
     categories = sorted({c for cats in summary["category_iou"].values() for c in cats})
     if categories:
         lines += ["", "Per-category object IoU (matched by visible mask; unmatched count 0):", "",
