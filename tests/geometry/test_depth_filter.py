@@ -12,7 +12,8 @@ from scenecomplete.geometry.depth_filter import DepthFilterParams, filter_depth
 from scenecomplete.model import CameraIntrinsics, RGBDFrame
 from scenecomplete.pipeline.config import load_pipeline_config
 from scenecomplete.pipeline.ingest import ingest_frame
-from scenecomplete.pipeline.steps import step_digest
+from scenecomplete.pipeline.steps import load_frame, step_digest
+from scenecomplete.pipeline.table import frame_inputs, segmentation_inputs
 from scenecomplete.storage import ArtifactStore
 
 FX = 600.0
@@ -194,3 +195,18 @@ def test_ingest_key_follows_the_filter_parameters():
     # The stages read the filtered depth; the raw depth stays beside it.
     assert (store.get_array(default.depth)[30:90, 130] == 0).all()
     assert (store.get_array(default.raw_depth)[30:90, 130] == np.float32(0.85)).all()
+
+
+def test_segmentation_reads_the_depth_as_read_and_the_other_stages_the_filtered_depth():
+    ref, _, store = _ingest({})
+    filtered, as_read = load_frame(store, ref), load_frame(store, ref, as_read=True)
+    # The mixed pixels the filter removed are the jump a segmenter separates objects by.
+    assert (filtered.depth[30:90, 130] == 0).all()
+    assert (as_read.depth[30:90, 130] == np.float32(0.85)).all()
+    # Their keys say which depth they read: enumerate and segment name the raw depth too.
+    assert f"segmentation-depth:{ref.raw_depth.sha256}" in segmentation_inputs(ref)
+    assert not any(item.startswith("segmentation-depth:") for item in frame_inputs(ref))
+    # Without a filter there is one depth, and both spellings read it.
+    off, _, off_store = _ingest({"ingest.filter_depth": False})
+    assert np.array_equal(load_frame(off_store, off).depth, load_frame(off_store, off, as_read=True).depth)
+    assert segmentation_inputs(off) == frame_inputs(off)
