@@ -95,27 +95,29 @@ def merge_regions(
     boundaries, regions merge when their colours are alike. A fragment (under
     ``fragment_pixels``) is handled first: it joins a neighbour that encloses it or is of a
     similar colour (tiny ones join across colour edges too), unless the boundary is mostly a
-    depth jump.
+    depth jump. The rules are :meth:`_RegionGraph.priority`.
+    """
+    if int(labels.max()) <= 1:
+        return labels
+    boundaries = _boundaries(labels, depth, jump, concave, params)
+    if boundaries is None:
+        return labels
+    graph = _RegionGraph(labels, rgb, concave, height, *boundaries, fragment_pixels, params)
+    graph.merge_all()
+    return graph.relabelled(labels)
+
+
+def _boundaries(
+    labels: np.ndarray, depth: np.ndarray, jump: np.ndarray, concave: np.ndarray, params: TabletopParams
+) -> tuple[dict[int, dict[int, np.ndarray]], np.ndarray] | None:
+    """Boundary statistics of the ``(H, W)`` ``labels``' adjacent pairs, or None if no two
+    regions touch.
+
+    Returns ``adjacency[a][b]`` = (pixel pairs, of which on a jump, geometric (a jump, a concave
+    crease or an occluding step), where a is in front, where b is in front), and ``(K+1,)``
+    each region's whole outline (pairs with any other label, the background included).
     """
     count = int(labels.max())
-    if count <= 1:
-        return labels
-    flat = labels.ravel()
-    area = np.bincount(flat, minlength=count + 1).astype(np.float64)
-    rgb_sum = np.stack(
-        [np.bincount(flat, weights=rgb[..., c].ravel().astype(np.float64), minlength=count + 1) for c in range(3)], 1
-    )
-    # Concave pixels inside each region: the inner surface of a bowl or a cup curves away.
-    concave_sum = np.bincount(flat, weights=concave.ravel().astype(np.float64), minlength=count + 1)
-    # How high each region reaches above the table (95th percentile: noise), for the rims.
-    top = np.full(count + 1, np.nan)
-    if height is not None:
-        for label, box in enumerate(ndimage.find_objects(labels), start=1):
-            if box is not None:
-                top[label] = np.percentile(height[box][labels[box] == label], 95)
-
-    # Boundary statistics per adjacent pair: pixel pairs, of which on a jump, of which concave;
-    # and each region's whole outline (pairs with any other label, the background included).
     codes, n_jump, n_geometric, n_low_front, n_high_front = [], [], [], [], []
     perimeter = np.zeros(count + 1)
     occluding = {axis: occluding_steps(depth, labels, axis, params) for axis in (0, 1)}
@@ -144,70 +146,109 @@ def merge_regions(
         n_high_front.append(np.where(first_low, second_front[across], first_front[across]))
     codes_all = np.concatenate(codes)
     if codes_all.size == 0:
-        return labels
+        return None
     unique, inverse = np.unique(codes_all, return_inverse=True)
     totals = np.bincount(inverse).astype(np.float64)
     jumps = np.bincount(inverse, weights=np.concatenate(n_jump).astype(np.float64))
     geometric = np.bincount(inverse, weights=np.concatenate(n_geometric).astype(np.float64))
     low_front = np.bincount(inverse, weights=np.concatenate(n_low_front).astype(np.float64))
     high_front = np.bincount(inverse, weights=np.concatenate(n_high_front).astype(np.float64))
-    # adjacency[a][b] = (pairs, on a jump, geometric, where a is in front, where b is in front)
     adjacency: dict[int, dict[int, np.ndarray]] = {}
     for code, stats in zip(unique.tolist(), np.stack([totals, jumps, geometric, low_front, high_front], axis=1)):
         a, b = divmod(code, count + 1)
         adjacency.setdefault(a, {})[b] = stats
         adjacency.setdefault(b, {})[a] = stats[[0, 1, 2, 4, 3]]
+    return adjacency, perimeter
 
-    merged = UnionFind(count + 1)
-    version = np.zeros(count + 1, np.int64)
 
-    # Each region's convex hull (pixel coordinates), for the silhouette a merge would make.
-    hulls: dict[int, np.ndarray] = {}
-    for label, box in enumerate(ndimage.find_objects(labels), start=1):
-        if box is not None:
-            v, u = np.nonzero(labels[box] == label)
+def _solidity(pixels: float, hull: np.ndarray) -> float:
+    # Pixel centres: the hull of a region's pixels is about half its outline short of its area.
+    hull_area = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0
+    return float(pixels / hull_area)
+
+
+class _RegionGraph:
+    """The regions of one frame as they merge: each region's statistics (area, colour,
+    concavity, top, convex hull, outline), the boundaries between them, and a queue of the
+    pairs that may merge, most similar first."""
+
+    def __init__(
+        self,
+        labels: np.ndarray,
+        rgb: np.ndarray,
+        concave: np.ndarray,
+        height: np.ndarray | None,
+        adjacency: dict[int, dict[int, np.ndarray]],
+        perimeter: np.ndarray,
+        fragment_pixels: int,
+        params: TabletopParams,
+    ) -> None:
+        count = int(labels.max())
+        flat = labels.ravel()
+        self.area = np.bincount(flat, minlength=count + 1).astype(np.float64)
+        self.rgb_sum = np.stack(
+            [np.bincount(flat, weights=rgb[..., c].ravel().astype(np.float64), minlength=count + 1) for c in range(3)],
+            1,
+        )
+        # Concave pixels inside each region: the inner surface of a bowl or a cup curves away.
+        self.concave_sum = np.bincount(flat, weights=concave.ravel().astype(np.float64), minlength=count + 1)
+        # How high each region reaches above the table (95th percentile: noise), for the rims.
+        self.top = np.full(count + 1, np.nan)
+        # Each region's convex hull (pixel coordinates), for the silhouette a merge would make.
+        self.hulls: dict[int, np.ndarray] = {}
+        for label, box in enumerate(ndimage.find_objects(labels), start=1):
+            if box is None:
+                continue
+            inside = labels[box] == label
+            if height is not None:
+                self.top[label] = np.percentile(height[box][inside], 95)
+            v, u = np.nonzero(inside)
             pixels = np.column_stack([u + box[1].start, v + box[0].start]).astype(np.int32)
-            hulls[label] = cv2.convexHull(pixels).reshape(-1, 2)
+            self.hulls[label] = cv2.convexHull(pixels).reshape(-1, 2)
+        self.adjacency = adjacency
+        self.perimeter = perimeter
+        self.fragment_pixels = fragment_pixels
+        self.params = params
+        self.merged = UnionFind(count + 1)
+        self.version = np.zeros(count + 1, np.int64)
+        self.heap: list[tuple[float, int, int, int, int]] = []
 
-    def solidity(pixels: float, hull: np.ndarray) -> float:
-        # Pixel centres: the hull of a region's pixels is about half its outline short of its area.
-        hull_area = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0
-        return float(pixels / hull_area)
+    def union_solidity(self, a: int, b: int) -> float:
+        return _solidity(self.area[a] + self.area[b], cv2.convexHull(np.concatenate([self.hulls[a], self.hulls[b]])))
 
-    def union_solidity(a: int, b: int) -> float:
-        return solidity(area[a] + area[b], cv2.convexHull(np.concatenate([hulls[a], hulls[b]])))
-
-    def completes(a: int, b: int) -> bool:
+    def completes(self, a: int, b: int) -> bool:
         """Whether the union of two regions is a compact silhouette at least as convex as the
         less convex of the two: print on a box fills the box's outline, while two objects side
         by side leave a notch between them that neither had."""
-        union = union_solidity(a, b)
-        parts = min(solidity(area[a], hulls[a]), solidity(area[b], hulls[b]))
-        return union >= params.convex_merge_solidity and union >= parts - params.solidity_tolerance
+        union = self.union_solidity(a, b)
+        parts = min(_solidity(self.area[a], self.hulls[a]), _solidity(self.area[b], self.hulls[b]))
+        return union >= self.params.convex_merge_solidity and union >= parts - self.params.solidity_tolerance
 
-    def level_rims(a: int, b: int) -> bool:
+    def level_rims(self, a: int, b: int) -> bool:
         """Whether two regions reach the same height, as a container's far rim, seen over its
         near one, does (within 2 cm or a fifth of it); an object standing behind another
         has a top of its own. True without a table to measure from."""
+        top = self.top
         if np.isnan(top[a]) or np.isnan(top[b]):
             return True
         return abs(top[a] - top[b]) <= max(0.02, 0.2 * max(top[a], top[b]))
 
-    def priority(a: int, b: int) -> float | None:
+    def priority(self, a: int, b: int) -> float | None:
         """Merge priority of two current regions (lower first), None if they must stay apart."""
-        total, jumped, geometric, a_front, b_front = adjacency[a][b]
+        params, area, perimeter = self.params, self.area, self.perimeter
+        total, jumped, geometric, a_front, b_front = self.adjacency[a][b]
         jump_fraction = jumped / total
         cut = geometric / total > params.geometric_boundary
-        distance = float(colour_distance(rgb_sum[a] / area[a], rgb_sum[b] / area[b]))
+        distance = float(colour_distance(self.rgb_sum[a] / area[a], self.rgb_sum[b] / area[b]))
         small = a if area[a] <= area[b] else b
-        if area[small] < fragment_pixels and jump_fraction <= params.jump_boundary:
+        if area[small] < self.fragment_pixels and jump_fraction <= params.jump_boundary:
             # A fragment joins a neighbour of its colour (a sliver between creases) or, across a
             # boundary with no depth jump at all, one that surrounds it (print on a box, a
             # highlight) or any neighbour when it is tiny. A small region of another colour at a
             # crease or a step is a small object of its own (a fork on a plate).
             seamless = jump_fraction <= 0.1
             enclosed = seamless and total / max(1.0, perimeter[small]) >= 0.6
-            tiny = seamless and not cut and area[small] < fragment_pixels / 4
+            tiny = seamless and not cut and area[small] < self.fragment_pixels / 4
             if enclosed or tiny or distance < 2 * params.colour_merge:
                 # Fragments first, smallest and most similar first; the boundary length favours
                 # the neighbour that surrounds the fragment.
@@ -219,9 +260,9 @@ def merge_regions(
             cut
             and max(a_front, b_front) > 2 * min(a_front, b_front)
             and distance < params.seen_into_colour_merge
-            and concave_sum[behind] >= params.seen_into_concavity * area[behind]
-            and union_solidity(a, b) >= params.seen_into_solidity
-            and (jump_fraction < 0.5 or level_rims(a, b))
+            and self.concave_sum[behind] >= params.seen_into_concavity * area[behind]
+            and self.union_solidity(a, b) >= params.seen_into_solidity
+            and (jump_fraction < 0.5 or self.level_rims(a, b))
         ):
             # Seen into: the inside of a bowl or a cup lies behind its front wall, across the
             # rim, is of its colour and curves away (concave); together the two make one convex
@@ -229,7 +270,7 @@ def merge_regions(
             # depth jump, a container's far rim is as high as its near one, while an object
             # behind has a top of its own.
             return params.colour_merge + distance
-        if not cut and total >= params.convex_merge_shared * perimeter[small] and completes(a, b):
+        if not cut and total >= params.convex_merge_shared * perimeter[small] and self.completes(a, b):
             # Print, labels and the faces of one box differ in colour but join without a step
             # or a concave crease along much of their outline, and together they complete one
             # compact silhouette; two objects side by side leave a notch between them, and two
@@ -248,30 +289,22 @@ def merge_regions(
             return params.colour_merge + distance
         return None
 
-    heap: list[tuple[float, int, int, int, int]] = []
-
-    def push(a: int, b: int) -> None:
-        p = priority(a, b)
+    def push(self, a: int, b: int) -> None:
+        p = self.priority(a, b)
         if p is not None:
-            heapq.heappush(heap, (p, a, b, int(version[a]), int(version[b])))
+            heapq.heappush(self.heap, (p, a, b, int(self.version[a]), int(self.version[b])))
 
-    for a, neighbours in adjacency.items():
-        for b in neighbours:
-            if a < b:
-                push(a, b)
-    while heap:
-        _, a, b, va, vb = heapq.heappop(heap)
-        if not merged.is_root(a) or not merged.is_root(b) or version[a] != va or version[b] != vb:
-            continue  # stale: one side merged or changed since this entry was pushed
-        # Merge b into a: sum statistics, combine boundaries, re-score a's boundaries.
-        merged.union(a, b)
-        hulls[a] = cv2.convexHull(np.concatenate([hulls[a], hulls.pop(b)])).reshape(-1, 2)
-        area[a] += area[b]
-        rgb_sum[a] += rgb_sum[b]
-        concave_sum[a] += concave_sum[b]
-        top[a] = np.fmax(top[a], top[b])
-        perimeter[a] += perimeter[b] - 2 * adjacency[a][b][0]
-        version[a] += 1
+    def merge(self, a: int, b: int) -> None:
+        """Merge b into a: sum statistics, combine boundaries, re-score a's boundaries."""
+        adjacency = self.adjacency
+        self.merged.union(a, b)
+        self.hulls[a] = cv2.convexHull(np.concatenate([self.hulls[a], self.hulls.pop(b)])).reshape(-1, 2)
+        self.area[a] += self.area[b]
+        self.rgb_sum[a] += self.rgb_sum[b]
+        self.concave_sum[a] += self.concave_sum[b]
+        self.top[a] = np.fmax(self.top[a], self.top[b])
+        self.perimeter[a] += self.perimeter[b] - 2 * adjacency[a][b][0]
+        self.version[a] += 1
         for c, stats in adjacency.pop(b).items():
             if c == a:
                 continue
@@ -280,9 +313,23 @@ def merge_regions(
             adjacency[c][a] = adjacency[c][a] + towards_b if a in adjacency[c] else towards_b.copy()
         del adjacency[a][b]
         for c in list(adjacency[a]):
-            push(a, c)
+            self.push(a, c)
 
-    roots = merged.roots()
-    _, compact = np.unique(roots, return_inverse=True)
-    # Label 0 is its own root and the smallest, so it stays 0.
-    return compact.astype(np.int32)[labels]
+    def merge_all(self) -> None:
+        """Merge the most similar pair while any pair may merge."""
+        for a, neighbours in self.adjacency.items():
+            for b in neighbours:
+                if a < b:
+                    self.push(a, b)
+        while self.heap:
+            _, a, b, va, vb = heapq.heappop(self.heap)
+            merged, version = self.merged, self.version
+            if not merged.is_root(a) or not merged.is_root(b) or version[a] != va or version[b] != vb:
+                continue  # stale: one side merged or changed since this entry was pushed
+            self.merge(a, b)
+
+    def relabelled(self, labels: np.ndarray) -> np.ndarray:
+        """``labels`` with each merged set as one label, 1..K in order of their roots."""
+        _, compact = np.unique(self.merged.roots(), return_inverse=True)
+        # Label 0 is its own root and the smallest, so it stays 0.
+        return compact.astype(np.int32)[labels]
