@@ -178,7 +178,10 @@ def run_dataset(
     logger.info("%d scene(s): %d up to date, %d to reconstruct", len(wanted), len(outcomes), len(pending))
 
     scene_task = reconstruct_scene_task.with_options(**retry_options())
-    submit = lambda s: scene_task.submit(dataset_url, layout, s, config, store)
+
+    def submit(s: str) -> Any:
+        return scene_task.submit(dataset_url, layout, s, config, store)
+
     seconds: dict[str, float] = {}
 
     def finished() -> Iterator[tuple[str, Callable[[], SceneManifest]]]:

@@ -82,7 +82,9 @@ def evaluate_dataset(
     problems: dict[str, str] = {}
     scorable = [o.scene_id for o in summary.outcomes if o.status in SCORED]
     score = score_scene_task.with_options(**retry_options())
-    submit = lambda s: score.submit(dataset_url, layout, s, store, list(baselines), metrics)
+
+    def submit(s: str) -> Any:
+        return score.submit(dataset_url, layout, s, store, list(baselines), metrics)
 
     def unscored(scene_id: str, failure: SceneFailure) -> str:
         # The scene's reconstruction stands (it is committed); only its scores are missing.

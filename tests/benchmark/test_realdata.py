@@ -4,6 +4,7 @@ to end, and (when the shared real frames are present) two real frames."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np

@@ -75,7 +75,10 @@ def test_dataset_flow_records_an_internal_error_as_the_cli_does(box_dataset, tmp
     from tests.support.plugins import RaisingGenerateConfig
 
     out = f"file://{tmp_path}/out"
-    generate = lambda: RaisingGenerateConfig(raises="zero_division", scenes=["scene2"], seed=1)
+
+    def generate():
+        return RaisingGenerateConfig(raises="zero_division", scenes=["scene2"], seed=1)
+
     state = reconstruct_dataset(str(box_dataset), out, config=_config(generate=generate), max_in_flight=2, return_state=True)
     assert state.is_failed()
     summary = state.result(raise_on_failure=False)
