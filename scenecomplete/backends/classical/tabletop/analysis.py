@@ -132,21 +132,60 @@ def subsample_frame(frame: RGBDFrame, stride: int) -> RGBDFrame:
     return RGBDFrame(scene_id=frame.scene_id, rgb=rgb, depth=depth, intrinsics=intrinsics, source=frame.source)
 
 
-def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarray] | None) -> TabletopAnalysis:
-    """:func:`analyze_tabletop` at the frame's own resolution."""
-    height_px, width_px = frame.shape
-    image_area = height_px * width_px
+def _points_in_workspace(frame: RGBDFrame, params: TabletopParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(H, W)`` bool valid pixels, ``(H, W)`` float32 denoised depth (0 where invalid) and
+    ``(H, W, 3)`` camera-frame points, with what lies outside ``workspace_box`` invalid."""
     valid = frame.valid_depth
     depth = denoised_depth(frame.depth, valid)
-    points = pixel_rays(frame.intrinsics).astype(np.float32) * depth[..., None]  # (H, W, 3)
+    points = pixel_rays(frame.intrinsics).astype(np.float32) * depth[..., None]
     if params.workspace_box is not None:
         # Outside the user's workspace is background: the table is not searched there either.
         low, high = np.asarray(params.workspace_box[0::2]), np.asarray(params.workspace_box[1::2])
         valid = valid & np.all((points >= low) & (points <= high), axis=-1)
-        if not valid.any():
-            return TabletopAnalysis(table_plane=None, objects=[], message="no depth inside the workspace box")
         depth = np.where(valid, depth, 0.0).astype(np.float32)
         points = np.where(valid[..., None], points, 0.0).astype(np.float32)
+    return valid, depth, points
+
+
+def _around(mask: np.ndarray, margin: int) -> tuple[slice, slice]:
+    """The crop of ``mask``'s (``(H, W)`` bool, not empty) bounding box grown by ``margin``
+    pixels, within the image."""
+    rows, cols = np.nonzero(mask)
+    return (
+        slice(max(0, rows.min() - margin), min(mask.shape[0], rows.max() + margin + 1)),
+        slice(max(0, cols.min() - margin), min(mask.shape[1], cols.max() + margin + 1)),
+    )
+
+
+def _over_segment(
+    rgb: np.ndarray, depth: np.ndarray, points: np.ndarray, valid: np.ndarray, foreground: np.ndarray, params: TabletopParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The foreground cut along depth jumps, concave creases and colour edges: ``(H, W)`` int32
+    region labels, then the ``(H, W, 3)`` normals and the ``(H, W)`` bool jump, concave and
+    colour-edge maps they were cut along."""
+    # Normals from the objects' points only: the table must not bend a thin object's normals.
+    normals, smoothed = surface_normals(points, foreground, params.normal_radius)
+    jump = depth_edges(depth, valid, params)
+    concave = concave_edges(normals, smoothed, params)
+    # Normals mix both sides of a depth jump; a crease found there is an artefact.
+    near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * params.normal_radius + 3,) * 2, np.uint8)).astype(bool)
+    concave &= ~near_jump
+    # Colour statistics use a 5x5 blur (noise); colour edges a 3x3 one (sharper).
+    lab_sharp = cv2.cvtColor(cv2.GaussianBlur(rgb, (3, 3), 0).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+    colour_edge = colour_edges(lab_sharp, params.colour_edge)
+    edges = foreground & (jump | concave | colour_edge)
+    labels = label_components(foreground & ~edges, min_pixels=12)
+    labels = fill_nearest(labels, foreground, max_distance=2 * params.normal_radius + 3)
+    return labels, normals, jump, concave, colour_edge
+
+
+def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarray] | None) -> TabletopAnalysis:
+    """:func:`analyze_tabletop` at the frame's own resolution."""
+    height_px, width_px = frame.shape
+    image_area = height_px * width_px
+    valid, depth, points = _points_in_workspace(frame, params)
+    if params.workspace_box is not None and not valid.any():
+        return TabletopAnalysis(table_plane=None, objects=[], message="no depth inside the workspace box")
 
     # The table check needs normals of every surface; at half resolution they are cheap enough.
     coarse_valid = valid[::2, ::2]
@@ -155,7 +194,7 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
     plane, plane_note = find_table(
         points[valid], points[::2, ::2][coarse_valid], coarse_normals[coarse_valid], pixel_area, params
     )
-    # Colour statistics on a 5x5 blur (noise); colour edges (below) on a 3x3 one (sharper).
+    # Colour statistics on a 5x5 blur (noise).
     rgb_blur = cv2.GaussianBlur(frame.rgb, (5, 5), 0)
     if plane is not None:
         height = signed_distance(points.reshape(-1, 3), plane).reshape(depth.shape).astype(np.float32)
@@ -175,12 +214,7 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
         return TabletopAnalysis(table_plane=plane, objects=[], message=nothing)
 
     # Everything from here on looks only at the objects and a margin of table around them.
-    margin = 4 * params.fill_radius + 2 * params.normal_radius + 4
-    rows, cols = np.nonzero(foreground)
-    crop = (
-        slice(max(0, rows.min() - margin), min(height_px, rows.max() + margin + 1)),
-        slice(max(0, cols.min() - margin), min(width_px, cols.max() + margin + 1)),
-    )
+    crop = _around(foreground, 4 * params.fill_radius + 2 * params.normal_radius + 4)
     valid, depth, points = valid[crop], depth[crop], points[crop]
     foreground, table_pixels, unlike_table, within_table = (
         foreground[crop],
@@ -189,22 +223,11 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
         within_table[crop],
     )
     height = height[crop] if height is not None else None
-    # Normals from the objects' points only: the table must not bend a thin object's normals.
-    normals, smoothed = surface_normals(points, foreground, params.normal_radius)
-
     rgb_blur = rgb_blur[crop]
-    jump = depth_edges(depth, valid, params)
-    concave = concave_edges(normals, smoothed, params)
-    # Normals mix both sides of a depth jump; a crease found there is an artefact.
-    near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * params.normal_radius + 3,) * 2, np.uint8)).astype(bool)
-    concave &= ~near_jump
-    lab_sharp = cv2.cvtColor(cv2.GaussianBlur(frame.rgb[crop], (3, 3), 0).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
-    colour_edge = colour_edges(lab_sharp, params.colour_edge)
-
-    edges = foreground & (jump | concave | colour_edge)
-    labels = label_components(foreground & ~edges, min_pixels=12)
-    labels = fill_nearest(labels, foreground, max_distance=2 * params.normal_radius + 3)
-    regions = labels
+    regions, normals, jump, concave, colour_edge = _over_segment(
+        frame.rgb[crop], depth, points, valid, foreground, params
+    )
+    labels = regions
     labels = merge_regions(
         labels,
         depth=depth,
@@ -216,20 +239,13 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
         params=params,
     )
     min_pixels = max(1, int(params.min_object_fraction * image_area))
-    if trace is not None:
-        trace.update(
-            crop=np.array([[crop[0].start, crop[0].stop], [crop[1].start, crop[1].stop]]),
-            jump=jump,
-            concave=concave,
-            colour_edge=colour_edge,
-            foreground=foreground,
-            regions=regions,
-            merged=labels,
-        )
+    merged = labels
     gap_px = round(params.bridge_gap_fraction * max(height_px, width_px))
     labels = bridge_occlusions(labels, points, valid, unlike_table, rgb_blur, frame.intrinsics.fx, gap_px, params)
     if trace is not None:
-        trace.update(bridged=labels, within_table=within_table)
+        crop_box = np.array([[crop[0].start, crop[0].stop], [crop[1].start, crop[1].stop]])
+        trace.update(crop=crop_box, jump=jump, concave=concave, colour_edge=colour_edge, foreground=foreground)
+        trace.update(regions=regions, merged=merged, bridged=labels, within_table=within_table)
         if height is not None:
             trace["height"] = height
     image_edge = np.ones(frame.shape, bool)
