@@ -35,10 +35,10 @@ from flows.storage import open_store
 from scenecomplete.datasets import open_dataset
 from scenecomplete.errors import ArtifactCorrupted
 from scenecomplete.model import SceneFailure, SceneManifest, SceneStatus
+from scenecomplete.pipeline import steps
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.dataset import failure_line, failure_reason, run_scenes, store_recorder
 from scenecomplete.pipeline.export import stage_provenance
-from scenecomplete.pipeline import steps
 from scenecomplete.pipeline.table import calls_per_scene
 from scenecomplete.storage import ArtifactStore
 from tasks.retry import retry_options

@@ -12,9 +12,9 @@ from typing import Annotated, Any, Optional
 
 import numpy as np
 import typer
-from typer.exceptions import TyperException
 from rich.console import Console
 from rich.table import Table
+from typer.exceptions import TyperException
 
 from scenecomplete.errors import InputError, SceneCompleteError
 
@@ -317,9 +317,7 @@ def benchmark(
 
     from rich.progress import Progress
 
-    from scenecomplete.benchmark.run import run_benchmark
-
-    from scenecomplete.benchmark.run import SPLITS
+    from scenecomplete.benchmark.run import SPLITS, run_benchmark
 
     if split not in SPLITS:
         raise typer.BadParameter(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")

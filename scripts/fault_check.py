@@ -47,8 +47,8 @@ sys.path.insert(0, str(REPO / "scripts"))  # hostile_corpus's run_case
 from scenecomplete.storage import ArtifactStore  # noqa: E402
 from tests.flows.conftest import write_upstream_scene  # noqa: E402
 from tests.pipeline.simple_backends import box_frame  # noqa: E402
-from tests.support.plugins import SIMPLE_YAML, install_test_plugins  # noqa: E402
 from tests.support.hostile import camera_matrix, tabletop, write_frame, write_png  # noqa: E402
+from tests.support.plugins import SIMPLE_YAML, install_test_plugins  # noqa: E402
 from tests.support.scenes import assert_consistent, partial_files, stray_files  # noqa: E402
 
 THREE = ((-0.12, 0.03), (0.0, -0.02), (0.12, 0.0))

@@ -322,8 +322,8 @@ def smoke_scene(tiny: bool) -> SmokeScene:
     """Render the scene at 640x480 (a D435's colour camera) or 128x96 for ``--tiny``."""
     import trimesh
 
-    from scenecomplete.geometry.transforms import look_at, rigid_inverse
     from scenecomplete.geometry.render import render_meshes
+    from scenecomplete.geometry.transforms import look_at, rigid_inverse
     from scenecomplete.model import CameraIntrinsics, RGBDFrame
 
     width, height = (128, 96) if tiny else (640, 480)

@@ -17,7 +17,6 @@ from scenecomplete.benchmark.scene_config import TABLE_ID, SceneConfig
 from scenecomplete.benchmark.ycb import load_ycb_model, ycb_object_names, ycb_stable_poses
 from scenecomplete.geometry.transforms import rigid_inverse, rotation_about, rotation_angle, transform_points, yaw
 
-
 # --------------------------------------------------------------------------------------------
 # Small geometry helpers
 

@@ -75,7 +75,12 @@ import numpy as np
 import trimesh
 
 from scenecomplete.benchmark.appearance import printed_texture
-from scenecomplete.benchmark.camera import camera_on_sphere, choose_camera, d435_colour_intrinsics, table_plane_in_camera
+from scenecomplete.benchmark.camera import (
+    camera_on_sphere,
+    choose_camera,
+    d435_colour_intrinsics,
+    table_plane_in_camera,
+)
 from scenecomplete.benchmark.noise import apply_depth_noise
 from scenecomplete.benchmark.placement import object_body, place_objects
 from scenecomplete.benchmark.render import PALETTE, render_scene

@@ -8,6 +8,7 @@ images, and is what crosses process boundaries.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -17,6 +18,7 @@ from scenecomplete.model.camera import CameraIntrinsics
 from scenecomplete.model.objects import Provenance
 from scenecomplete.model.pose import Pose
 from scenecomplete.validation import check_scene_id
+
 
 @dataclass(frozen=True, eq=False)
 class RGBDFrame:

@@ -23,7 +23,6 @@ from typing import Any, Protocol
 
 from scenecomplete.pipeline.budget import FrameBudget
 
-
 STEP_ATTRIBUTE = "scenecomplete_step"
 
 

@@ -43,7 +43,14 @@ from scenecomplete.pipeline.results import (
     StepResult,
 )
 from scenecomplete.pipeline.table import DigestKey, FrameKey, IndexKey, Step
-from scenecomplete.stages.contracts import AmodalView, Candidate, GeneratedShape, GenerationInput, Registration, SceneContext
+from scenecomplete.stages.contracts import (
+    AmodalView,
+    Candidate,
+    GeneratedShape,
+    GenerationInput,
+    Registration,
+    SceneContext,
+)
 from scenecomplete.stages.registry import BackendConfig
 from scenecomplete.stages.shared import bounding_box, lift_mask
 from scenecomplete.storage import ArtifactStore, artifact_digest, artifact_key

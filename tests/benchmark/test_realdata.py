@@ -26,8 +26,8 @@ from scenecomplete.benchmark.realdata import (
     table_band_mask,
 )
 from scenecomplete.model import CameraIntrinsics
-from tests.support.realdata import require_realdata
 from tests.backends.classical.tabletop_scenes import BLUE_CYLINDER, RED_BOX, YELLOW_BOX, render
+from tests.support.realdata import require_realdata
 
 CAMERA = CameraIntrinsics(fx=100.0, fy=100.0, cx=49.5, cy=49.5, width=100, height=100)
 

@@ -40,9 +40,8 @@ def test_best_of_hypotheses_picks_each_objects_closest_hypothesis_by_ground_trut
     import numpy as np
     import trimesh
 
-    from scenecomplete.benchmark.baselines import Reconstruction
+    from scenecomplete.benchmark.baselines import Reconstruction, base_method
     from scenecomplete.benchmark.report import _label
-    from scenecomplete.benchmark.baselines import base_method
     from scenecomplete.benchmark.run import best_of_hypotheses
 
     truth = trimesh.creation.box(extents=(0.06, 0.04, 0.08))

@@ -59,12 +59,12 @@ from pydantic import Field
 from scenecomplete.backends.foundation._common import (
     TorchBackendConfig,
     Weights,
+    find_local_dir,
     load_once,
     release,
     require,
     weights_digest,
 )
-from scenecomplete.backends.foundation._common import find_local_dir
 from scenecomplete.errors import BackendUnavailable, InputError
 from scenecomplete.model import Pose
 from scenecomplete.stages.contracts import GenerationInput, Registration

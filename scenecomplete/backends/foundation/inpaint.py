@@ -56,8 +56,8 @@ from scipy import ndimage
 
 from scenecomplete.backends.foundation._common import (
     TorchBackendConfig,
-    find_local_dir,
     Weights,
+    find_local_dir,
     load_once,
     release,
     require,

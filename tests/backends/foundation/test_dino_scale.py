@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from scenecomplete.stages.shared import ScaleEstimationError
 from scenecomplete.backends.foundation import _common
 from scenecomplete.backends.foundation.dino_scale import (
     Dinov2ScaleConfig,
@@ -25,6 +24,7 @@ from scenecomplete.stages.contracts import (
     SceneContext,
 )
 from scenecomplete.stages.registry import load_backend_config
+from scenecomplete.stages.shared import ScaleEstimationError
 
 pytest.importorskip("transformers")
 

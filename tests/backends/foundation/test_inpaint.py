@@ -3,7 +3,6 @@ random Stable Diffusion inpainting pipeline run through the real loading code on
 
 from __future__ import annotations
 
-
 import cv2
 import numpy as np
 import pytest

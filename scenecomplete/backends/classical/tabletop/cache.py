@@ -15,7 +15,6 @@ from scenecomplete.backends.classical.tabletop.params import TabletopParams
 from scenecomplete.backends.classical.tabletop.result import TabletopAnalysis
 from scenecomplete.model import RGBDFrame
 
-
 _CACHE: OrderedDict[str, TabletopAnalysis] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 _CACHE_SIZE = 8

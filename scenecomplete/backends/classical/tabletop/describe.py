@@ -10,7 +10,6 @@ from scipy import ndimage
 from scenecomplete.backends.classical.tabletop.params import TabletopParams
 from scenecomplete.backends.classical.tabletop.result import TabletopObject
 
-
 _COLOUR_NAMES = ("red", "orange", "yellow", "green", "blue", "purple", "pink", "brown", "white", "grey", "black")
 
 
