@@ -73,29 +73,12 @@ class ClassicalRegisterConfig(BackendConfig):
         gt=0.0,
         description="Voxel size of the observed cloud and of the mesh samples ICP matches against, metres.",
     )
-    max_points: int = Field(
-        default=1500, ge=50, description="Observed points kept after voxel downsampling (a regular subset beyond this)."
-    )
-    inlier_distance: float = Field(
-        default=0.005,
-        gt=0.0,
-        description="An observed point this close to the mesh's visible surface is an inlier (fitness, RMSE), metres.",
-    )
-    judge_spacing: float = Field(
-        default=0.002,
-        gt=0.0,
-        description="Spacing of the visible-side samples that fitness and RMSE are measured against, metres.",
-    )
-    free_space_weight: float = Field(
-        default=1.0,
-        ge=0.0,
-        description="Merit lost per unit share of visible mesh surface lying in seen-empty space (needs depth).",
-    )
-    free_space_margin: float = Field(
-        default=0.01,
-        ge=0.0,
-        description="A surface point this far in front of the measured depth is in seen-empty space, metres.",
-    )
+    # The pose score's own parameters, defined once in PoseScoring.
+    max_points: int = PoseScoring.model_fields["max_points"]
+    inlier_distance: float = PoseScoring.model_fields["inlier_distance"]
+    judge_spacing: float = PoseScoring.model_fields["judge_spacing"]
+    free_space_weight: float = PoseScoring.model_fields["free_space_weight"]
+    free_space_margin: float = PoseScoring.model_fields["free_space_margin"]
     # A pose the generator placed.
     trusted_merit: float = Field(
         default=0.6,

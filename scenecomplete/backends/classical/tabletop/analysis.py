@@ -158,11 +158,16 @@ def _around(mask: np.ndarray, margin: int) -> tuple[slice, slice]:
 
 
 def _over_segment(
-    rgb: np.ndarray, depth: np.ndarray, points: np.ndarray, valid: np.ndarray, foreground: np.ndarray, params: TabletopParams
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The foreground cut along depth jumps, concave creases and colour edges: ``(H, W)`` int32
-    region labels, then the ``(H, W, 3)`` normals and the ``(H, W)`` bool jump, concave and
-    colour-edge maps they were cut along."""
+    colour_edge: np.ndarray,
+    depth: np.ndarray,
+    points: np.ndarray,
+    valid: np.ndarray,
+    foreground: np.ndarray,
+    params: TabletopParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The foreground cut along depth jumps, concave creases and the ``(H, W)`` bool
+    ``colour_edge``: ``(H, W)`` int32 region labels, then the ``(H, W, 3)`` normals and the
+    ``(H, W)`` bool jump and concave maps they were cut along."""
     # Normals from the objects' points only: the table must not bend a thin object's normals.
     normals, smoothed = surface_normals(points, foreground, params.normal_radius)
     jump = depth_edges(depth, valid, params)
@@ -170,13 +175,10 @@ def _over_segment(
     # Normals mix both sides of a depth jump; a crease found there is an artefact.
     near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * params.normal_radius + 3,) * 2, np.uint8)).astype(bool)
     concave &= ~near_jump
-    # Colour statistics use a 5x5 blur (noise); colour edges a 3x3 one (sharper).
-    lab_sharp = cv2.cvtColor(cv2.GaussianBlur(rgb, (3, 3), 0).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
-    colour_edge = colour_edges(lab_sharp, params.colour_edge)
     edges = foreground & (jump | concave | colour_edge)
     labels = label_components(foreground & ~edges, min_pixels=12)
     labels = fill_nearest(labels, foreground, max_distance=2 * params.normal_radius + 3)
-    return labels, normals, jump, concave, colour_edge
+    return labels, normals, jump, concave
 
 
 def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarray] | None) -> TabletopAnalysis:
@@ -194,13 +196,15 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
     plane, plane_note = find_table(
         points[valid], points[::2, ::2][coarse_valid], coarse_normals[coarse_valid], pixel_area, params
     )
-    # Colour statistics on a 5x5 blur (noise).
+    # Colour statistics on a 5x5 blur (noise); colour edges on a 3x3 one (sharper).
     rgb_blur = cv2.GaussianBlur(frame.rgb, (5, 5), 0)
+    lab_sharp = cv2.cvtColor(cv2.GaussianBlur(frame.rgb, (3, 3), 0).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+    colour_edge = colour_edges(lab_sharp, params.colour_edge)
     if plane is not None:
         height = signed_distance(points.reshape(-1, 3), plane).reshape(depth.shape).astype(np.float32)
         height[~valid] = 0.0
         foreground, table_pixels, unlike_table, within_table = foreground_on_table(
-            points, height, valid, coarse_normals, frame.rgb, rgb_blur, plane, params
+            points, height, valid, coarse_normals, colour_edge, rgb_blur, plane, params
         )
     else:
         height = None
@@ -224,9 +228,8 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
     )
     height = height[crop] if height is not None else None
     rgb_blur = rgb_blur[crop]
-    regions, normals, jump, concave, colour_edge = _over_segment(
-        frame.rgb[crop], depth, points, valid, foreground, params
-    )
+    colour_edge = colour_edge[crop]
+    regions, normals, jump, concave = _over_segment(colour_edge, depth, points, valid, foreground, params)
     labels = regions
     labels = merge_regions(
         labels,

@@ -65,22 +65,24 @@ def lit_colour(rgb_pixels: np.ndarray) -> np.ndarray:
 
 def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Least-squares sphere through ``(N, 3)`` points (N >= 4): centre ``(3,)``, radius and RMS
-    radial residual, metres. Algebraic fit (``|p|^2 = 2 c . p + k``), which is linear."""
-    design = np.column_stack([2.0 * points, np.ones(len(points))])
-    solution, *_ = np.linalg.lstsq(design, (points**2).sum(axis=1), rcond=None)
-    centre = solution[:3]
-    radius = float(np.sqrt(max(solution[3] + centre @ centre, 0.0)))
-    residual = np.linalg.norm(points - centre, axis=1) - radius
-    return centre, radius, float(np.sqrt(np.mean(residual**2)))
+    radial residual, metres."""
+    return _fit_round(points)
 
 
 def fit_circle(points_2d: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Least-squares circle through ``(N, 2)`` points (N >= 3): centre ``(2,)``, radius, RMS."""
-    design = np.column_stack([2.0 * points_2d, np.ones(len(points_2d))])
-    solution, *_ = np.linalg.lstsq(design, (points_2d**2).sum(axis=1), rcond=None)
-    centre = solution[:2]
-    radius = float(np.sqrt(max(solution[2] + centre @ centre, 0.0)))
-    residual = np.linalg.norm(points_2d - centre, axis=1) - radius
+    return _fit_round(points_2d)
+
+
+def _fit_round(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The algebraic fit (``|p|^2 = 2 c . p + k``, linear) of a circle or sphere to ``(N, D)``
+    points: centre ``(D,)``, radius and RMS radial residual."""
+    dims = points.shape[1]
+    design = np.column_stack([2.0 * points, np.ones(len(points))])
+    solution, *_ = np.linalg.lstsq(design, (points**2).sum(axis=1), rcond=None)
+    centre = solution[:dims]
+    radius = float(np.sqrt(max(solution[dims] + centre @ centre, 0.0)))
+    residual = np.linalg.norm(points - centre, axis=1) - radius
     return centre, radius, float(np.sqrt(np.mean(residual**2)))
 
 

@@ -10,7 +10,6 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from scenecomplete.backends.classical.tabletop.cues import colour_edges
 from scenecomplete.backends.classical.tabletop.merge import colour_distance
 from scenecomplete.backends.classical.tabletop.params import TabletopParams, noise_sigma
 from scenecomplete.geometry.plane import fit_plane_ransac, plane_basis, signed_distance
@@ -118,7 +117,7 @@ def foreground_on_table(
     height: np.ndarray,
     valid: np.ndarray,
     coarse_normals: np.ndarray,
-    rgb: np.ndarray,
+    colour_edge: np.ndarray,
     rgb_blur: np.ndarray,
     plane: np.ndarray,
     params: TabletopParams,
@@ -128,7 +127,7 @@ def foreground_on_table(
     Args:
         points: ``(H, W, 3)`` camera-frame points; ``height``: ``(H, W)`` metres above the table;
         valid: pixels with depth; coarse_normals: ``(H/2, W/2, 3)`` normals of every surface;
-        rgb: ``(H, W, 3)`` colour image; rgb_blur: the same smoothed.
+        colour_edge: ``(H, W)`` bool colour edges; rgb_blur: ``(H, W, 3)`` smoothed colour image.
 
     Returns:
         ``foreground`` (standing objects, and flat ones told from the table by colour),
@@ -158,8 +157,8 @@ def foreground_on_table(
     halo = _depth_halo(
         at_table & table_coloured,
         table_coloured & valid & (height > min_height) & (height < params.halo_height),
-        rgb,
-        params,
+        colour_edge,
+        params.halo_px,
     )
     rising = rising & ~halo
     surface = _main_surface((facing_up & like_table[::2, ::2]) | halo[::2, ::2], rising[::2, ::2])
@@ -208,10 +207,10 @@ def _set_off(flat: np.ndarray, table: np.ndarray, rgb: np.ndarray, threshold: fl
     return keep[labels]
 
 
-def _depth_halo(surface: np.ndarray, candidates: np.ndarray, rgb: np.ndarray, params: TabletopParams) -> np.ndarray:
+def _depth_halo(surface: np.ndarray, candidates: np.ndarray, colour_edge: np.ndarray, width: int) -> np.ndarray:
     """``(H, W)`` bool: the ``candidates`` (table-coloured pixels that read a little above the
-    table) within ``halo_px`` of the table's ``surface`` (both ``(H, W)`` bool) and reached from
-    it without crossing a colour edge of ``rgb`` (``(H, W, 3)``).
+    table) within ``width`` pixels of the table's ``surface`` and reached from it without
+    crossing a ``colour_edge`` (all ``(H, W)`` bool).
 
     Structured-light and stereo sensors match windows of pixels, so their depth edges are
     smoothed: beside an object, the table reads as a ramp up to the object's height over the
@@ -219,15 +218,13 @@ def _depth_halo(surface: np.ndarray, candidates: np.ndarray, rgb: np.ndarray, pa
     are still the table's; taken for the object, they widen it and join neighbouring objects
     along the strips of table between them.
     """
-    width = params.halo_px
     if width == 0 or not candidates.any():
         return np.zeros_like(candidates)
     size = 2 * width + 1
     near = cv2.dilate(surface.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
     # An object whose colour the table's model admits still has a colour edge along its
     # outline; the sensor's ramp does not.
-    lab = cv2.cvtColor(cv2.GaussianBlur(rgb, (3, 3), 0).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
-    reach = candidates & near.astype(bool) & ~colour_edges(lab, params.colour_edge)
+    reach = candidates & near.astype(bool) & ~colour_edge
     _, labels = cv2.connectedComponents((reach | surface).astype(np.uint8), connectivity=4)
     attached = np.zeros(labels.max() + 1, bool)
     attached[np.unique(labels[surface])] = True
