@@ -10,11 +10,14 @@ from __future__ import annotations
 
 from functools import cache
 from importlib.metadata import entry_points
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from scenecomplete.errors import ConfigError
+
+if TYPE_CHECKING:
+    from scenecomplete.stages.checks import Check
 
 ENTRY_POINT_GROUP = "scenecomplete.backends"
 
@@ -44,6 +47,12 @@ class BackendConfig(BaseModel):
     def uses_gpu(self) -> bool:
         """Whether this backend runs a model on a GPU (its tasks are then metered by the gpu limit)."""
         return False
+
+    def checks(self) -> list[Check]:
+        """What this backend needs on this machine and whether it is there (``scenecomplete doctor``,
+        and the preflight of a run). Never raises for something missing: each check says what to do.
+        Backends that need nothing beyond the project's own dependencies return none."""
+        return []
 
     def key_version(self) -> str:
         """Version string that enters artifact keys; weights-backed configs add a digest."""
