@@ -64,7 +64,20 @@ class RegisterResult(StepResult):
     watertight: bool
 
 
+class SampledScene(BaseModel):
+    """One complete scene drawn by selection: which seed each object takes, its score and weight."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    choice: dict[int, int] = Field(description="Object index -> the seed of its hypothesis.")
+    score: float = Field(description="The scene score of this choice.")
+    weight: float = Field(ge=0.0, le=1.0, description="Posterior weight, normalised over the drawn scenes.")
+
+
 class SelectResult(StepResult):
     ranking: dict[int, tuple[int, ...]] = Field(description="Per object, seeds best first.")
     scores: dict[str, float] = Field(description="'<object>/<seed>' -> score.")
     terms: dict[str, dict[str, float]] = Field(default_factory=dict)
+    samples: tuple[SampledScene, ...] = Field(
+        default=(), description="Complete scenes drawn from the scene score, the selected one first."
+    )

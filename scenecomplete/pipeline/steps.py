@@ -37,6 +37,7 @@ from scenecomplete.pipeline.results import (
     GenerateResult,
     InpaintResult,
     RegisterResult,
+    SampledScene,
     ScaleResult,
     SegmentResult,
     SelectResult,
@@ -482,6 +483,10 @@ def select_scene(
             ranking={index: tuple(order) for index, order in selection.ranking.items()},
             scores={f"{o}/{h}": float(s) for (o, h), s in selection.scores.items()},
             terms={f"{o}/{h}": {k: float(v) for k, v in t.items()} for (o, h), t in selection.terms.items()},
+            samples=tuple(
+                SampledScene(choice=dict(sample.choice), score=float(sample.score), weight=float(sample.weight))
+                for sample in selection.samples
+            ),
         )
 
     return run_cached(store, config, (frame_ref, segmentation, registered), SelectResult, compute, budget)

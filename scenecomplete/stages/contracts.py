@@ -134,12 +134,28 @@ class Candidate:
 
 
 @dataclass(frozen=True)
+class SceneSample:
+    """One complete scene drawn from the selector's posterior: object -> hypothesis index."""
+
+    choice: dict[int, int]
+    score: float
+    weight: float
+
+
+@dataclass(frozen=True)
 class Selection:
-    """The selector's decision: per object, hypothesis indices best first, with their scores."""
+    """The selector's decision: per object, hypothesis indices best first, with their scores.
+
+    ``weights`` holds each hypothesis's posterior weight (those of one object sum to 1) and
+    ``samples`` the complete scenes drawn jointly, the selected (top-1) scene first; a selector
+    that does not sample gives the top-1 scene alone.
+    """
 
     ranking: dict[int, list[int]]
     scores: dict[tuple[int, int], float]
     terms: dict[tuple[int, int], dict[str, float]] = field(default_factory=dict)
+    weights: dict[tuple[int, int], float] = field(default_factory=dict)
+    samples: tuple[SceneSample, ...] = ()
 
 
 @runtime_checkable
