@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, Protocol, runtime_checkable
 
 from scenecomplete.model import FrameRef
 from scenecomplete.pipeline.results import StepResult
@@ -58,6 +58,13 @@ class IndexKey:
 KeyPart = FrameKey | DigestKey | IndexKey
 
 
+@runtime_checkable
+class _Seeded(Protocol):
+    """A per-seed step result: a later step's seed comes from the one it consumes."""
+
+    seed: int
+
+
 @dataclass(frozen=True)
 class Step:
     """One row of the step table."""
@@ -97,7 +104,7 @@ class Step:
         if self.seed is None:
             return hashes, None
         source = inputs[self.seed]
-        return hashes, source.seed if isinstance(source, StepResult) else int(source)
+        return hashes, source.seed if isinstance(source, _Seeded) else int(source)
 
 
 def segmentation_inputs(ref: FrameRef) -> list[str]:
