@@ -8,7 +8,7 @@ import trimesh
 from scipy.optimize import linprog
 from scipy.spatial.transform import Rotation
 
-import scenecomplete.evaluation.grasps as grasps_mod
+import scenecomplete.evaluation.collision as collision_mod
 from scenecomplete.errors import InputError
 from scenecomplete.evaluation import (
     CollisionScene,
@@ -19,6 +19,7 @@ from scenecomplete.evaluation import (
     gripper_boxes,
     sample_antipodal_grasps,
 )
+from scenecomplete.evaluation.grasps import AnyOfScenes
 
 TABLE = np.array([0.0, 0.0, 1.0, 0.0])  # z = 0, normal up
 
@@ -138,7 +139,7 @@ def _lp_intersects(tet: trimesh.Trimesh, c, R, h) -> bool:
 
 @pytest.mark.parametrize("max_splits", [0, 12])
 def test_box_collision_matches_linear_programming(monkeypatch, max_splits):
-    monkeypatch.setattr(grasps_mod, "_MAX_SPLITS", max_splits)  # 0: pure SAT path
+    monkeypatch.setattr(collision_mod, "_MAX_SPLITS", max_splits)  # 0: pure SAT path
     rng = np.random.default_rng(0)
     agree = hits = 0
     n = 150
@@ -201,3 +202,23 @@ def test_rejects_bad_config():
         sample_antipodal_grasps([_box(0.04)], None, config=GraspSamplerConfig(depth_max=0.06))
     with pytest.raises(InputError, match="table_plane"):
         grasp_collision([_box(0.04)], [_box(0.04)], np.array([0.0, 0, 0, 1]))
+
+
+def test_robust_grasps_avoid_what_any_sample_fills():
+    # The truth reaches 6 cm further back than the top-1 scene; one sample of three has it right.
+    gt = [_box((0.04, 0.12, 0.05), (0, 0.03, 0.025))]
+    top = [_box((0.04, 0.06, 0.05), (0, 0.0, 0.025))]
+    samples = [top, [_box((0.04, 0.08, 0.05), (0, 0.01, 0.025))], gt]
+    config = GraspSamplerConfig(n_grasps=30)
+    plain = grasp_collision(gt, top, TABLE, config=config, rng=3)
+    robust = grasp_collision(gt, top, TABLE, config=config, rng=3, sample_meshes=samples)
+    assert plain.n_found == robust.n_found == 30
+    assert plain.gc > 20.0
+    assert robust.gc == 0.0
+    for sample in samples:
+        assert not CollisionScene(sample, TABLE).grasps_collide(robust.grasps, GripperConfig()).any()
+
+
+def test_any_of_scenes_needs_a_scene():
+    with pytest.raises(InputError, match="at least one scene"):
+        AnyOfScenes([])
