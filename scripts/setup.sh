@@ -29,7 +29,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   # torch first, exactly pinned: a looser request can pull a multi-GB CUDA build.
   "$venv/bin/python" -m pip install -q "torch==2.13.0"
   # Exactly the versions CI tested (constraints.txt), not whatever is newest today.
-  "$venv/bin/python" -m pip install -q -e "$repo[dev,dask,foundation]" -c "$repo/constraints.txt"
+  "$venv/bin/python" -m pip install -q -e "$repo[dev,dask,foundation,simulation]" -c "$repo/constraints.txt"
   echo "$want" > "$stamp"
 fi
 export PATH="$venv/bin:$PATH"

@@ -16,7 +16,7 @@ LAYERS = {
     "model": 1,
     "geometry": 2, "storage": 2,
     "stages": 3,
-    "datasets": 4, "evaluation": 4,
+    "datasets": 4, "evaluation": 4, "simulation": 4,
     "backends": 5,
     "pipeline": 6,
     "benchmark": 7,

@@ -1,0 +1,104 @@
+"""Collision shapes for an object: an approximate convex decomposition with a bounded part count.
+
+The simulator collides convex shapes. CoACD (the default) cuts a mesh where it is concave and
+returns the convex hulls of the pieces; V-HACD (``vhacdx``) is the older voxel method; a single
+convex hull is exact for a convex object and a documented choice for speed. Each method is what
+the configuration names: a missing package is an error that says what to install, never a quiet
+switch to another method.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from scenecomplete.errors import BackendUnavailable
+
+if TYPE_CHECKING:
+    import trimesh
+
+    from scenecomplete.simulation.params import ExportParams
+
+MIN_PART_VOLUME_FRACTION = 1e-3
+"""Parts smaller than this share of the object's hull volume are dropped: a sliver a simulator
+cannot collide robustly, and no support for anything."""
+
+
+def collision_parts(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["trimesh.Trimesh"]:
+    """Convex parts (each a closed convex mesh, object frame, metres) covering ``mesh``: at
+    most ``config.max_hulls``, never none (the object's convex hull when a method returns nothing usable)."""
+    hull = mesh.convex_hull
+    if config.decomposition == "convex_hull":
+        return [hull]
+    reduced = decimated(mesh, config.decimate_faces)
+    if config.decomposition == "coacd":
+        parts = _coacd(reduced, config)
+    else:
+        parts = _vhacd(reduced, config)
+    floor = MIN_PART_VOLUME_FRACTION * max(float(hull.volume), 1e-12)
+    kept = [part for part in parts if len(part.vertices) >= 4 and float(part.volume) > floor]
+    kept.sort(key=lambda part: -float(part.volume))
+    return kept[: config.max_hulls] or [hull]
+
+
+def decimated(mesh: "trimesh.Trimesh", faces: int) -> "trimesh.Trimesh":
+    """``mesh`` reduced to about ``faces`` faces by quadric edge collapse (pymeshlab), keeping its
+    topology; a mesh already that small is returned as it is."""
+    import trimesh
+
+    if len(mesh.faces) <= faces:
+        return mesh
+    import pymeshlab
+
+    meshes = pymeshlab.MeshSet()
+    meshes.add_mesh(pymeshlab.Mesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32)))
+    meshes.meshing_decimation_quadric_edge_collapse(targetfacenum=int(faces), preservetopology=True)
+    out = meshes.current_mesh()
+    return trimesh.Trimesh(out.vertex_matrix(), out.face_matrix(), process=True)
+
+
+def _coacd(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["trimesh.Trimesh"]:
+    try:
+        import coacd
+    except ImportError as error:
+        raise BackendUnavailable(
+            "the simulate stage's decomposition 'coacd' needs the coacd package: pip install 'scenecomplete[simulation]'"
+            " (or set simulate.decomposition=convex_hull)"
+        ) from error
+    import trimesh
+
+    coacd.set_log_level("error")
+    pieces = coacd.run_coacd(
+        coacd.Mesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32)),
+        threshold=config.concavity,
+        max_convex_hull=config.max_hulls,
+        # A reconstruction is closed but not always manifold; "auto" remeshes only when it is not.
+        preprocess_mode="auto",
+        resolution=400,
+        mcts_iterations=20,
+        mcts_max_depth=2,
+        mcts_nodes=10,
+        seed=0,
+    )
+    return [trimesh.Trimesh(vertices, faces, process=True).convex_hull for vertices, faces in pieces]
+
+
+def _vhacd(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["trimesh.Trimesh"]:
+    try:
+        import vhacdx
+    except ImportError as error:
+        raise BackendUnavailable(
+            "the simulate stage's decomposition 'vhacd' needs the vhacdx package: pip install vhacdx"
+            " (or set simulate.decomposition=coacd)"
+        ) from error
+    import trimesh
+
+    pieces = vhacdx.compute_vhacd(
+        np.asarray(mesh.vertices, np.float64),
+        np.asarray(mesh.faces, np.uint32),
+        maxConvexHulls=config.max_hulls,
+        resolution=100_000,
+        asyncACD=False,
+    )
+    return [trimesh.Trimesh(vertices, faces, process=True).convex_hull for vertices, faces in pieces]

@@ -1,0 +1,100 @@
+"""The settle check: load the exported MJCF in MuJoCo, simulate, measure how far each object moved.
+
+A plausible reconstruction rests where it was placed: objects that interpenetrate are pushed
+apart, one floating above the table falls, one completed with the wrong underside tips over.
+The check records each object's displacement and rotation after ``settle_s`` seconds and the
+deepest contact at t = 0; an object settles when it moved less than ``settled_m`` and
+``settled_deg``, a scene when all of its objects do.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Mapping
+
+import numpy as np
+
+from scenecomplete.errors import BackendUnavailable, InputError
+
+if TYPE_CHECKING:
+    from scenecomplete.simulation.params import ExportParams
+
+UNSTABLE_M = 1e3
+"""What a displacement reads when the simulation blew up (a non-finite position)."""
+
+
+def mujoco_module():
+    try:
+        import mujoco
+    except ImportError as error:
+        raise BackendUnavailable(
+            "the simulate stage needs MuJoCo: pip install 'scenecomplete[simulation]' (the mujoco package, CPU)"
+        ) from error
+    return mujoco
+
+
+def load_model(files: Mapping[str, bytes], folder: Path | None = None):
+    """The MuJoCo model of an export's files (``scene.xml`` and the meshes it names), written to
+    ``folder`` (a temporary one by default) and loaded from there as a user would."""
+    mujoco = mujoco_module()
+    with tempfile.TemporaryDirectory(prefix="scenecomplete-mjcf-") as temporary:
+        root = Path(folder or temporary)
+        for name, data in files.items():
+            (root / name).parent.mkdir(parents=True, exist_ok=True)
+            (root / name).write_bytes(data)
+        try:
+            return mujoco.MjModel.from_xml_path(str(root / "scene.xml"))
+        except ValueError as error:
+            raise InputError(root / "scene.xml", f"MuJoCo cannot load the exported scene: {error}") from error
+
+
+def settle(model, names: list[str], config: "ExportParams") -> dict[str, dict[str, object]]:
+    """Simulate ``model`` for ``config.settle_s`` seconds; per body name: ``displacement_m``,
+    ``rotation_deg``, ``penetration_m`` (deepest contact at t = 0), ``settled`` and ``settled_pose``
+    ``(4, 4)`` (object to world, after the simulation)."""
+    mujoco = mujoco_module()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    ids = {name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) for name in names}
+    start = {name: (data.xpos[i].copy(), data.xquat[i].copy()) for name, i in ids.items()}
+    depth = _penetrations(model, data)
+    for _ in range(int(round(config.settle_s / model.opt.timestep))):
+        mujoco.mj_step(model, data)
+    found = {}
+    for name, i in ids.items():
+        position, quaternion = data.xpos[i], data.xquat[i]
+        if np.isfinite(position).all() and np.isfinite(quaternion).all():
+            moved = float(np.linalg.norm(position - start[name][0]))
+            turned = float(np.degrees(2 * np.arccos(min(1.0, abs(float(np.dot(quaternion, start[name][1])))))))
+            pose = np.eye(4)
+            pose[:3, :3] = data.xmat[i].reshape(3, 3)
+            pose[:3, 3] = position
+        else:
+            moved, turned, pose = UNSTABLE_M, 180.0, np.eye(4)
+        found[name] = {
+            "displacement_m": moved,
+            "rotation_deg": turned,
+            "penetration_m": depth.get(i, 0.0),
+            "settled": moved < config.settled_m and turned < config.settled_deg,
+            "settled_pose": pose,
+        }
+    return found
+
+
+def _penetrations(model, data) -> dict[int, float]:
+    """Per body id, the deepest penetrating contact it is part of (metres, positive)."""
+    deepest: dict[int, float] = {}
+    for contact in data.contact[: data.ncon]:
+        if contact.dist >= 0:
+            continue
+        for geom in (contact.geom1, contact.geom2):
+            body = int(model.geom_bodyid[geom])
+            deepest[body] = max(deepest.get(body, 0.0), float(-contact.dist))
+    return deepest
+
+
+def cpu_seconds() -> float:
+    """CPU seconds of this process so far (every thread: CoACD and MuJoCo may use several)."""
+    return time.process_time()
