@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from typing import Any
 
 from deployments.parameters import DatasetRun, EvaluationRun, ReprocessRun, SceneRun
 from flows.dataset import reconstruct_dataset
@@ -42,7 +43,7 @@ def build_deployments(
 ) -> list:
     """The deployments, with these defaults; runs may override every parameter."""
     task_runner = build_task_runner(runner or RunnerSettings.from_env())
-    base = {"dataset_url": dataset_url, "out_url": out_url, "config": PipelineChoice(profile=profile), "storage_block": storage_block}
+    base: dict[str, Any] = {"dataset_url": dataset_url, "out_url": out_url, "config": PipelineChoice(profile=profile), "storage_block": storage_block}
     tags = ["scenecomplete"]
     return [
         reconstruct_dataset.with_options(task_runner=task_runner).to_deployment(

@@ -59,7 +59,7 @@ class RunnerSettings(BaseModel):
             workers = int(workers_text) if workers_text else None
         except ValueError:
             raise ConfigError(f"{WORKERS_VARIABLE} must be a whole number, got {workers_text!r}") from None
-        return cls(kind=kind, workers=workers, address=address)
+        return cls.model_validate({"kind": kind, "workers": workers, "address": address})  # kind is checked above
 
 
 def build_task_runner(settings: RunnerSettings | None = None) -> TaskRunner:

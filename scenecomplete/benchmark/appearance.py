@@ -195,7 +195,8 @@ def _pick_colour(rng: np.random.Generator, avoid: tuple[float, float, float]) ->
     candidates = [c for c in _PRINT_COLOURS if np.abs(np.subtract(c, avoid)).sum() > 90]
     base = candidates[int(rng.integers(len(candidates)))]
     jitter = rng.uniform(-15.0, 15.0, size=3)
-    return tuple(float(v) for v in np.clip(np.asarray(base, dtype=np.float64) + jitter, 0.0, 255.0))
+    r, g, b = (float(v) for v in np.clip(np.asarray(base, dtype=np.float64) + jitter, 0.0, 255.0))
+    return r, g, b
 
 
 def _contrast(rgb) -> tuple[float, float, float]:
@@ -222,7 +223,7 @@ def printed_texture(
     extent = np.maximum(high - low, 1e-3)
     main = int(np.argmax(extent))
     others = [a for a in range(3) if a != main]
-    base = tuple(float(v) for v in base_rgb)
+    base = (float(base_rgb[0]), float(base_rgb[1]), float(base_rgb[2]))
     radius = max(0.5 * float(np.mean(extent[others])), 1e-3)
     circumference = 2.0 * np.pi * radius
     length = float(extent[main])

@@ -78,9 +78,10 @@ def _hull(points: np.ndarray) -> trimesh.Trimesh | None:
 
 def _gt_masks(sample: SceneSample) -> np.ndarray:
     gt = sample.ground_truth
-    if gt is None or any(o.visible_mask is None for o in gt.objects):
+    masks = [] if gt is None else [o.visible_mask for o in gt.objects]
+    if gt is None or any(mask is None for mask in masks):
         raise ValueError(f"{sample.frame.scene_id}: baselines need ground-truth visible masks")
-    return np.stack([o.visible_mask.astype(bool) for o in gt.objects])
+    return np.stack([mask.astype(bool) for mask in masks if mask is not None])
 
 
 def _voxel_shell(points: np.ndarray) -> trimesh.Trimesh | None:
@@ -113,7 +114,9 @@ def _voxel_shell(points: np.ndarray) -> trimesh.Trimesh | None:
 def _per_object(sample: SceneSample, close) -> Reconstruction:
     frame = sample.frame
     masks = _gt_masks(sample)
-    meshes, kept, sources = [], [], []
+    meshes: list[trimesh.Trimesh] = []
+    kept: list[np.ndarray] = []
+    sources: list[int | None] = []
     for index, mask in enumerate(masks):
         try:
             closed = close(lift_mask(frame.depth, frame.intrinsics, mask))
@@ -141,7 +144,9 @@ def hull_extrude(sample: SceneSample) -> Reconstruction:
     frame = sample.frame
     masks = _gt_masks(sample)
     plane = estimate_table_plane(frame, masks)
-    meshes, kept, sources = [], [], []
+    meshes: list[trimesh.Trimesh] = []
+    kept: list[np.ndarray] = []
+    sources: list[int | None] = []
     for index, mask in enumerate(masks):
         points = lift_mask(frame.depth, frame.intrinsics, mask)
         if plane is not None and len(points):
@@ -158,6 +163,7 @@ def hull_extrude(sample: SceneSample) -> Reconstruction:
 def oracle(sample: SceneSample) -> Reconstruction:
     """The ground-truth meshes themselves."""
     masks = _gt_masks(sample)
+    assert sample.ground_truth is not None  # _gt_masks raised otherwise
     meshes = [object_mesh_in_camera(o) for o in sample.ground_truth.objects]
     return Reconstruction(meshes, masks, list(range(len(meshes))), estimate_table_plane(sample.frame, masks))
 

@@ -92,7 +92,7 @@ def choose_camera(
     config: SceneConfig,
     seed: int,
     attempt: int,
-) -> tuple[bool, SceneRaycaster, tuple[np.ndarray, float, float, float, np.ndarray]]:
+) -> tuple[float, SceneRaycaster, tuple[np.ndarray, float, float, float, np.ndarray], tuple[str, np.ndarray]]:
     """Step 3 of the module docstring.
 
     Returns:

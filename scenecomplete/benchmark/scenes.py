@@ -398,7 +398,7 @@ def generate_scene(
         camera_distance_m=distance,
         look_at_world=target,
         table_plane_camera=table_plane_in_camera(camera_to_world),
-        table_size_m=tuple(config.table_size_m),
+        table_size_m=(config.table_size_m[0], config.table_size_m[1]),
         objects=objects,
         rgb=rgb,
         depth=depth,

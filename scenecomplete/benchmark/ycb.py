@@ -313,6 +313,7 @@ def repair_watertight(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, RepairRep
         except ValueError:
             pass  # a shell manifold3d will not take: fall through to the generic repairs
     candidate = trimesh.util.concatenate(kept) if kept else cleaned
+    assert isinstance(candidate, trimesh.Trimesh)  # meshes concatenate to a mesh (typed as any Geometry)
     try:
         closed = close_holes(candidate, max_hole_edges=10_000)
         if is_closed(closed):
@@ -354,7 +355,7 @@ def ycb_model_path(name: str) -> Path:
         raw = trimesh.load_mesh(_package_stl_dir() / f"{name}.stl")
         closed, report = repair_watertight(raw)
         _atomic_write(cache_dir() / f"{name}.repair.json", json.dumps(asdict(report), indent=2).encode())
-        _atomic_write(path, closed.export(file_type="ply"))
+        _atomic_write(path, closed.export(file_type="ply"))  # type: ignore[arg-type]  # PLY is bytes; typed as any format's
     return path
 
 

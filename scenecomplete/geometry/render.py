@@ -316,12 +316,17 @@ def _colour_source(mesh: trimesh.Trimesh) -> str | None:
 
 def _interpolate_colour(mesh: trimesh.Trimesh, source: str, triangles: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     """``(N, 3)`` float colour at hit points given their triangles and barycentric ``(u, v)``."""
-    if source == "face":
-        return np.asarray(mesh.visual.face_colors, dtype=np.float64)[triangles, :3]
+    from trimesh.visual import ColorVisuals, TextureVisuals
+
+    visual = mesh.visual
     if source == "texture":
-        vertex_colours = np.asarray(mesh.visual.to_color().vertex_colors, dtype=np.float64)[:, :3]
+        assert isinstance(visual, TextureVisuals)  # the kind "texture" is TextureVisuals' kind
+        vertex_colours = np.asarray(visual.to_color().vertex_colors, dtype=np.float64)[:, :3]
     else:
-        vertex_colours = np.asarray(mesh.visual.vertex_colors, dtype=np.float64)[:, :3]
+        assert isinstance(visual, ColorVisuals)  # the kinds "face" and "vertex" are ColorVisuals' kinds
+        if source == "face":
+            return np.asarray(visual.face_colors, dtype=np.float64)[triangles, :3]
+        vertex_colours = np.asarray(visual.vertex_colors, dtype=np.float64)[:, :3]
     corners = np.asarray(mesh.faces)[triangles]
     # Open3D's barycentrics: hit = (1 - u - v) * A + u * B + v * C.
     weights = np.stack([1.0 - uvs[:, 0] - uvs[:, 1], uvs[:, 0], uvs[:, 1]], axis=1)

@@ -75,7 +75,7 @@ class RGBDFrame:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.depth.shape  # type: ignore[return-value]
+        return self.depth.shape
 
     @property
     def valid_depth(self) -> np.ndarray:

@@ -38,7 +38,8 @@ class Pose(BaseModel):
     def from_matrix(cls, matrix: np.ndarray) -> "Pose":
         """Build from a 4x4 array."""
         m = np.asarray(matrix, dtype=np.float64)
-        return cls(matrix=tuple(tuple(float(v) for v in row) for row in m))
+        # The validator checks the shape; ``tolist`` gives the same Python floats as ``float(v)``.
+        return cls.model_validate({"matrix": m.tolist()})
 
     @classmethod
     def from_rotation_translation(cls, rotation: np.ndarray, translation: np.ndarray) -> "Pose":

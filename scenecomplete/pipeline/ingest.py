@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from scenecomplete.errors import InputError
@@ -25,7 +27,7 @@ def ingest_frame(store: ArtifactStore, frame: RGBDFrame, ingest: IngestConfig) -
     raw_bytes = encode_npy(raw)
     rgb = store.put_bytes(f"inputs/{sha256_bytes(rgb_bytes)}.png", rgb_bytes, "image/png")
     raw_ref = store.put_bytes(f"inputs/{sha256_bytes(raw_bytes)}.npy", raw_bytes, "application/x-npy")
-    common = {"scene_id": frame.scene_id, "rgb": rgb, "intrinsics": frame.intrinsics, "source": frame.source}
+    common: dict[str, Any] = {"scene_id": frame.scene_id, "rgb": rgb, "intrinsics": frame.intrinsics, "source": frame.source}
     if not ingest.filter_depth:
         return FrameRef(depth=raw_ref, **common)
     params = ingest.depth_filter.model_dump(mode="json")

@@ -10,6 +10,7 @@ comparable and selection weighs them alike.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -51,6 +52,13 @@ class PoseScoring(BaseModel):
         ge=0.0,
         description="A surface point this far in front of the measured depth is in seen-empty space, metres.",
     )
+
+    @classmethod
+    def field(cls, name: str) -> Any:
+        """One scoring field as a registrar config's own field (its default, bounds and description).
+
+        Typed ``Any``, as pydantic's ``Field`` is, so that it can stand as a field's default."""
+        return cls.model_fields[name]
 
     @classmethod
     def of(cls, config: BaseModel) -> "PoseScoring":

@@ -46,6 +46,7 @@ import cv2
 import numpy as np
 from PIL import Image
 from scipy.spatial.transform import Rotation
+from trimesh.visual import ColorVisuals
 
 from scenecomplete.backends.foundation.inpaint import DEFAULT_PROMPT_TEMPLATE
 from scenecomplete.benchmark.render import PALETTE
@@ -163,6 +164,7 @@ def render_sample(
     if colour not in PALETTE:
         raise InputError(colour, f"not a palette colour (known: {', '.join(PALETTE)})")
     mesh = load_ycb_model(name)
+    assert isinstance(mesh.visual, ColorVisuals)  # the repaired YCB meshes carry colours, not textures
     mesh.visual.face_colors = np.array([*PALETTE[colour], 255], np.uint8)
     focal = FOCAL_FACTOR * size
     intrinsics = CameraIntrinsics(fx=focal, fy=focal, cx=(size - 1) / 2, cy=(size - 1) / 2, width=size, height=size)

@@ -128,8 +128,8 @@ class InpaintingSamples:
         except (OSError, KeyError) as error:
             raise InputError(self.folder / "metadata.jsonl", f"sample {index} cannot be read: {error}") from error
         if self.resolution is not None and image.size != (self.resolution, self.resolution):
-            image = image.resize((self.resolution, self.resolution), Image.BICUBIC)
-            mask = mask.resize((self.resolution, self.resolution), Image.NEAREST)
+            image = image.resize((self.resolution, self.resolution), Image.Resampling.BICUBIC)
+            mask = mask.resize((self.resolution, self.resolution), Image.Resampling.NEAREST)
         pixels = np.asarray(image, np.float32).transpose(2, 0, 1) / 127.5 - 1.0
         paint = (np.asarray(mask, np.float32) > 127.0).astype(np.float32)[None]
         return pixels, paint, str(record["caption"])

@@ -74,11 +74,11 @@ class ClassicalRegisterConfig(BackendConfig):
         description="Voxel size of the observed cloud and of the mesh samples ICP matches against, metres.",
     )
     # The pose score's own parameters, defined once in PoseScoring.
-    max_points: int = PoseScoring.model_fields["max_points"]
-    inlier_distance: float = PoseScoring.model_fields["inlier_distance"]
-    judge_spacing: float = PoseScoring.model_fields["judge_spacing"]
-    free_space_weight: float = PoseScoring.model_fields["free_space_weight"]
-    free_space_margin: float = PoseScoring.model_fields["free_space_margin"]
+    max_points: int = PoseScoring.field("max_points")
+    inlier_distance: float = PoseScoring.field("inlier_distance")
+    judge_spacing: float = PoseScoring.field("judge_spacing")
+    free_space_weight: float = PoseScoring.field("free_space_weight")
+    free_space_margin: float = PoseScoring.field("free_space_margin")
     # A pose the generator placed.
     trusted_merit: float = Field(
         default=0.6,
@@ -305,7 +305,7 @@ def _principal_orientations(initial: np.ndarray, mesh) -> list[tuple[str, np.nda
     :func:`_starts`. Together they try every face of the object's bounding box as the one
     towards any direction, whatever the initial pose got wrong."""
     centre, axes = _principal_frame(mesh)
-    found = []
+    found: list[tuple[str, np.ndarray]] = []
     for order in itertools.permutations(range(3)):
         for signs in itertools.product((1.0, -1.0), repeat=3):
             signed = np.zeros((3, 3))

@@ -82,6 +82,7 @@ def support_frame(points: np.ndarray, table_plane: np.ndarray | None) -> Support
     forward = _horizontal(_CAMERA_FORWARD, up)
     if forward is None:
         forward = _horizontal(-_CAMERA_UP, up)
+    assert forward is not None  # the camera's forward and up are orthogonal: ``up`` is parallel to at most one
     side = np.cross(up, forward)
     return SupportFrame(
         rotation=np.stack([forward, side, up], axis=1), origin=origin, has_table=table_plane is not None
