@@ -12,7 +12,9 @@ frame in this project), randomness comes only from the ``rng`` argument (a seed 
 * :mod:`.surface`: surface sampling, CD, EMD, MMD-EMD (and how objects are paired for each).
 * :mod:`.matching`: pairing reconstructed and GT objects by mask IoU or centroid distance.
 * :mod:`.grasps`: antipodal grasp sampler, parallel-jaw collision model, GC.
-* :mod:`.observation`: surface agreement, free-space violation, interpenetration.
+* :mod:`.observation`: surface agreement, free-space violation, interpenetration, depth disagreement.
+* :mod:`.collision`: the parallel-jaw gripper model and its collision test.
+* :mod:`.samples`: best of N, diversity, fidelity, calibration and robust GC of sampled scenes.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scenecomplete.errors import InputError
 from scenecomplete.evaluation._checks import as_masks, as_meshes, as_plane, spawn
 from scenecomplete.evaluation.grasps import (
+    AnyOfScenes,
     CollisionScene,
     GraspCollisionResult,
     Grasps,
@@ -35,6 +38,7 @@ from scenecomplete.evaluation.grasps import (
     GripperConfig,
     grasp_collision,
     gripper_boxes,
+    robust_grasps,
     sample_antipodal_grasps,
 )
 from scenecomplete.evaluation.matching import (
@@ -47,10 +51,12 @@ from scenecomplete.evaluation.matching import (
 from scenecomplete.evaluation.observation import (
     Interpenetration,
     ObservationMetrics,
+    depth_disagreement,
     free_space_mask,
     interpenetration,
     observation_metrics,
 )
+from scenecomplete.evaluation.samples import sample_metrics, spearman
 from scenecomplete.evaluation.surface import (
     MMDResult,
     SurfaceSamples,
@@ -74,6 +80,7 @@ from scenecomplete.evaluation.volume import (
 )
 
 __all__ = [
+    "AnyOfScenes",
     "CollisionScene",
     "GraspCollisionResult",
     "GraspSamplerConfig",
@@ -89,6 +96,7 @@ __all__ = [
     "VolumeIoU",
     "chamfer_distance",
     "contains",
+    "depth_disagreement",
     "emd",
     "free_space_mask",
     "grasp_collision",
@@ -107,9 +115,12 @@ __all__ = [
     "object_iou",
     "observation_metrics",
     "per_object_iou",
+    "robust_grasps",
     "sample_antipodal_grasps",
+    "sample_metrics",
     "sample_surface",
     "scene_metrics",
+    "spearman",
     "volume_iou",
 ]
 
@@ -209,7 +220,6 @@ def scene_metrics(
     plane = as_plane(table_plane, "table_plane")
     r_vol, r_obj_vol, r_surf, r_gt_obj, r_rec_obj, r_gc = spawn(rng, 6)
     timings: dict[str, float] = {}
-    nan = float("nan")
 
     t = time.perf_counter()
     matching = _pairing(gt, rec, gt_masks, recon_masks, config)
@@ -222,7 +232,29 @@ def scene_metrics(
     )
     timings["iou"] = time.perf_counter() - t
 
-    out: dict[str, Any] = {
+    out = _empty_row(miou, matching, config)
+    per_cd: list[float] = []
+    per_emd: list[float] = []
+    if rec:
+        per_cd, per_emd = _surface_rows(gt, rec, matching, config, (r_surf, r_gt_obj, r_rec_obj), out, timings)
+        if config.compute_gc:
+            t = time.perf_counter()
+            gc = grasp_collision(
+                gt, rec, plane, recon_table_plane=recon_table_plane, gripper=config.gripper, config=config.grasps,
+                rng=r_gc, require_closed=False,
+            )
+            out.update(gc=gc.gc, gc_found=gc.n_found, gc_colliding=gc.n_colliding)
+            timings["gc"] = time.perf_counter() - t
+    out.update(_per_object_rows(matching, obj_iou, per_cd, per_emd))
+    timings["total"] = sum(timings.values())
+    out["timings_s"] = timings
+    return out
+
+
+def _empty_row(miou: VolumeIoU, matching: Matching, config: MetricsConfig) -> dict[str, Any]:
+    """A scene's row before the surface and grasp metrics: those that need a reconstruction are NaN."""
+    nan = float("nan")
+    return {
         "miou": miou.iou,
         "miou_stderr": miou.stderr,
         "miou_samples": miou.n_samples,
@@ -238,47 +270,49 @@ def scene_metrics(
         "unmatched_gt": list(matching.unmatched_gt),
         "unmatched_recon": list(matching.unmatched_recon),
     }
-    per_cd: list[float] = []
-    per_emd: list[float] = []
-    if rec:
-        t = time.perf_counter()
-        rs_gt, rs_rec = r_surf.spawn(2)
-        a = sample_surface(gt, config.n_surface_points, rs_gt).points
-        b = sample_surface(rec, config.n_surface_points, rs_rec).points
-        out["cd"] = chamfer_distance(a, b)
-        timings["cd"] = time.perf_counter() - t
-        t = time.perf_counter()
-        out["emd"] = emd(a, b)
-        timings["emd"] = time.perf_counter() - t
 
-        t = time.perf_counter()
-        gt_clouds = object_clouds(gt, config.n_object_surface_points, r_gt_obj)
-        rec_clouds = object_clouds(rec, config.n_object_surface_points, r_rec_obj)
-        cache: dict[tuple[int, int], float] = {}
-        per_cd = matched_chamfer(gt_clouds, rec_clouds, matching.pairs)
-        per_emd = matched_emd(gt_clouds, rec_clouds, matching.pairs, cache=cache)
-        if config.compute_mmd:
-            mmd = mmd_emd(gt_clouds, rec_clouds, cache=cache)
-            out["mmd_emd"] = mmd.mmd
-            out["mmd_nearest"] = list(mmd.nearest)
-        timings["object_surface"] = time.perf_counter() - t
 
-        if config.compute_gc:
-            t = time.perf_counter()
-            gc = grasp_collision(
-                gt,
-                rec,
-                plane,
-                recon_table_plane=recon_table_plane,
-                gripper=config.gripper,
-                config=config.grasps,
-                rng=r_gc,
-                require_closed=False,
-            )
-            out.update(gc=gc.gc, gc_found=gc.n_found, gc_colliding=gc.n_colliding)
-            timings["gc"] = time.perf_counter() - t
+def _surface_rows(
+    gt: list[trimesh.Trimesh],
+    rec: list[trimesh.Trimesh],
+    matching: Matching,
+    config: MetricsConfig,
+    streams: tuple[np.random.Generator, np.random.Generator, np.random.Generator],
+    out: dict[str, Any],
+    timings: dict[str, float],
+) -> tuple[list[float], list[float]]:
+    """Scene CD and EMD and MMD-EMD into ``out``; the matched pairs' CD and EMD returned."""
+    r_surf, r_gt_obj, r_rec_obj = streams
+    t = time.perf_counter()
+    rs_gt, rs_rec = r_surf.spawn(2)
+    a = sample_surface(gt, config.n_surface_points, rs_gt).points
+    b = sample_surface(rec, config.n_surface_points, rs_rec).points
+    out["cd"] = chamfer_distance(a, b)
+    timings["cd"] = time.perf_counter() - t
+    t = time.perf_counter()
+    out["emd"] = emd(a, b)
+    timings["emd"] = time.perf_counter() - t
 
-    out["per_object"] = [
+    t = time.perf_counter()
+    gt_clouds = object_clouds(gt, config.n_object_surface_points, r_gt_obj)
+    rec_clouds = object_clouds(rec, config.n_object_surface_points, r_rec_obj)
+    cache: dict[tuple[int, int], float] = {}
+    per_cd = matched_chamfer(gt_clouds, rec_clouds, matching.pairs)
+    per_emd = matched_emd(gt_clouds, rec_clouds, matching.pairs, cache=cache)
+    if config.compute_mmd:
+        mmd = mmd_emd(gt_clouds, rec_clouds, cache=cache)
+        out["mmd_emd"] = mmd.mmd
+        out["mmd_nearest"] = list(mmd.nearest)
+    timings["object_surface"] = time.perf_counter() - t
+    return per_cd, per_emd
+
+
+def _per_object_rows(
+    matching: Matching, obj_iou: Sequence[VolumeIoU], per_cd: list[float], per_emd: list[float]
+) -> dict[str, Any]:
+    """``per_object`` (one row per matched pair) and its means."""
+    nan = float("nan")
+    rows = [
         {
             "gt_index": i,
             "recon_index": j,
@@ -290,9 +324,9 @@ def scene_metrics(
         }
         for k, ((i, j), s, v) in enumerate(zip(matching.pairs, matching.scores, obj_iou))
     ]
-    out["iou_matched"] = float(np.mean([v.iou for v in obj_iou])) if obj_iou else nan
-    out["cd_matched"] = float(np.mean(per_cd)) if per_cd else nan
-    out["emd_matched"] = float(np.mean(per_emd)) if per_emd else nan
-    timings["total"] = sum(timings.values())
-    out["timings_s"] = timings
-    return out
+    return {
+        "per_object": rows,
+        "iou_matched": float(np.mean([v.iou for v in obj_iou])) if obj_iou else nan,
+        "cd_matched": float(np.mean(per_cd)) if per_cd else nan,
+        "emd_matched": float(np.mean(per_emd)) if per_emd else nan,
+    }

@@ -15,6 +15,10 @@ reconstructed meshes placed in the camera frame (OpenCV: x right, y down, z forw
     image, behind the camera, or next to pixels without depth are not counted (unknown space).
 (c) **interpenetration**: the volume (m³) inside two reconstructed objects at once, per pair,
     and the volume of each object below the table plane.
+(d) **depth disagreement**: the reconstruction rendered from the camera against the observed
+    depth, over the valid pixels of the object masks: the mean of ``|rendered - observed|``
+    clipped at ``depth_truncation`` (3 cm), a pixel the render misses counting that much
+    (metres; scene level and per object).
 
 Volumes are Monte-Carlo estimates from uniform samples in the reconstruction's bounding box,
 with inside tests as in :mod:`scenecomplete.evaluation.volume`; each comes with its standard
@@ -158,6 +162,9 @@ class ObservationMetrics:
         recon_volume: volume of the union of the reconstructed objects, m³.
         free_space_margin: the margin used, metres.
         interpenetration: object-object and object-table overlap volumes.
+        depth_disagreement: mean clipped ``|rendered - observed|`` depth over the masks' valid
+            pixels, metres (NaN where there are none).
+        depth_disagreement_per_object: ``[i]`` the same over mask ``i``'s pixels.
     """
 
     surface_fraction: float
@@ -171,6 +178,8 @@ class ObservationMetrics:
     recon_volume: float
     free_space_margin: float
     interpenetration: Interpenetration
+    depth_disagreement: float = float("nan")
+    depth_disagreement_per_object: tuple[float, ...] = ()
 
     def as_dict(self) -> dict:
         ip = self.interpenetration
@@ -189,6 +198,8 @@ class ObservationMetrics:
             "interpenetration_pairwise": ip.pairwise.tolist(),
             "below_table_volume": ip.total_below_table,
             "below_table_per_object": ip.below_table.tolist(),
+            "depth_disagreement": self.depth_disagreement,
+            "depth_disagreement_per_object": list(self.depth_disagreement_per_object),
         }
 
 
@@ -254,10 +265,11 @@ def observation_metrics(
     *,
     surface_tol: float = 0.005,
     free_space_margin: float = 0.01,
+    depth_truncation: float = 0.03,
     n_samples: int = 500_000,
     rng: RngLike = 0,
 ) -> ObservationMetrics:
-    """Surface agreement, free-space violation and interpenetration of a reconstruction.
+    """Surface agreement, free-space violation, interpenetration and depth disagreement.
 
     Args:
         depth: ``(H, W)`` observed depth, metres (0 / NaN = no measurement).
@@ -269,6 +281,7 @@ def observation_metrics(
         surface_tol: distance (m) within which an observed point counts as explained.
         free_space_margin: how far (m) in front of the observed surface a point must be to count
             as a free-space violation (sensor noise tolerance).
+        depth_truncation: depth errors are clipped at this (m); a missed pixel counts this much.
         n_samples: uniform samples in the reconstruction's bounding box for the volumes.
         rng: seed or generator.
     """
@@ -284,13 +297,29 @@ def observation_metrics(
     plane = None if table_plane is None else as_plane(table_plane, "table_plane")
     surface_tol = positive(surface_tol, "surface_tol")
     free_space_margin = positive(free_space_margin, "free_space_margin", allow_zero=True)
+    depth_truncation = positive(depth_truncation, "depth_truncation")
     n_samples = count(n_samples, "n_samples")
-    gen = as_rng(rng)
-
-    # depth with invalid pixels as 0 for backproject/free-space lookups
+    # Invalid pixels as 0 for back-projection and the free-space lookups.
     clean = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
+    scene_fraction, per_object, n_points = _surface_agreement(clean, intrinsics, masks, ms, surface_tol)
+    volumes = _volume_terms(clean, intrinsics, ms, plane, free_space_margin, n_samples, as_rng(rng))
+    disagreement, disagreement_per = depth_disagreement(clean, intrinsics, masks, ms, depth_truncation)
+    return ObservationMetrics(
+        surface_fraction=scene_fraction,
+        surface_fraction_per_object=per_object,
+        n_observed_points=n_points,
+        surface_tol=surface_tol,
+        free_space_margin=free_space_margin,
+        depth_disagreement=disagreement,
+        depth_disagreement_per_object=disagreement_per,
+        **volumes,
+    )
 
-    # (a) surface agreement
+
+def _surface_agreement(
+    clean: np.ndarray, intrinsics: CameraIntrinsics, masks: np.ndarray, ms: list[trimesh.Trimesh], surface_tol: float
+) -> tuple[float, tuple[float, ...], int]:
+    """(a): the scene's share of explained observed points, each object's, and the point count."""
     union_pts = backproject(clean, intrinsics, masks.any(axis=0))
     scene_fraction = float("nan")
     if len(union_pts):
@@ -303,8 +332,19 @@ def observation_metrics(
             per_object.append(float("nan"))
             continue
         per_object.append(float(np.mean(_surface_distance(_distance_scene([m]), pts) <= surface_tol)))
+    return scene_fraction, tuple(per_object), len(union_pts)
 
-    # (b) free space and (c) interpenetration, on one set of samples
+
+def _volume_terms(
+    clean: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    ms: list[trimesh.Trimesh],
+    plane: np.ndarray | None,
+    free_space_margin: float,
+    n_samples: int,
+    gen: np.random.Generator,
+) -> dict:
+    """(b) free space and (c) interpenetration, on one set of samples: ObservationMetrics fields."""
     bounds = joint_bounds(ms)
     box_volume = float(np.prod(bounds[1] - bounds[0]))
     occ = occupancies(ms)
@@ -329,16 +369,37 @@ def observation_metrics(
         below_k += bk
     free_vol, free_se = _mc_volume(n_free, n_samples, box_volume)
     recon_vol, _ = _mc_volume(n_inside, n_samples, box_volume)
-    return ObservationMetrics(
-        surface_fraction=scene_fraction,
-        surface_fraction_per_object=tuple(per_object),
-        n_observed_points=len(union_pts),
-        surface_tol=surface_tol,
-        free_space_volume=free_vol,
-        free_space_volume_stderr=free_se,
-        free_space_fraction=n_free / n_inside if n_inside else float("nan"),
-        free_space_per_object=box_volume * free_per / n_samples,
-        recon_volume=recon_vol,
-        free_space_margin=free_space_margin,
-        interpenetration=_finish_interpenetration(pair_k, below_k, n_samples, box_volume),
-    )
+    return {
+        "free_space_volume": free_vol,
+        "free_space_volume_stderr": free_se,
+        "free_space_fraction": n_free / n_inside if n_inside else float("nan"),
+        "free_space_per_object": box_volume * free_per / n_samples,
+        "recon_volume": recon_vol,
+        "interpenetration": _finish_interpenetration(pair_k, below_k, n_samples, box_volume),
+    }
+
+
+def depth_disagreement(
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    masks: np.ndarray,
+    meshes: Sequence[trimesh.Trimesh],
+    truncation: float = 0.03,
+) -> tuple[float, tuple[float, ...]]:
+    """(d): mean clipped ``|rendered - observed|`` depth (m) over the masks' valid pixels, for
+    the scene and per object (mask ``i`` against the render of all meshes: what the camera
+    would see there). ``depth``: ``(H, W)`` metres, 0 where invalid; ``masks``: ``(M, H, W)``."""
+    from scenecomplete.geometry.render import render_meshes
+
+    view = render_meshes(list(meshes), intrinsics) if len(meshes) else None
+    valid = depth > 0
+    error = np.full(depth.shape, truncation, dtype=np.float64)
+    if view is not None:
+        hit = view.mask & valid
+        error[hit] = np.minimum(np.abs(view.depth[hit] - depth[hit]), truncation)
+
+    def mean_over(region: np.ndarray) -> float:
+        region = region & valid
+        return float(error[region].mean()) if region.any() else float("nan")
+
+    return mean_over(masks.any(axis=0)), tuple(mean_over(mask) for mask in masks)

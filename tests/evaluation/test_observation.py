@@ -113,3 +113,17 @@ def test_rejects_bad_inputs():
         observation_metrics(depth, K, [mask, mask], [_box(0.5, 0.6)])
     with pytest.raises(InputError, match="no valid"):
         observation_metrics(np.zeros_like(depth), K, [mask], [_box(0.5, 0.6)])
+
+
+def test_depth_disagreement_is_the_clipped_depth_error_over_the_mask():
+    depth, mask = _frame()
+    exact = observation_metrics(depth, K, [mask], [_box(Z_FRONT, 0.6)], n_samples=1000, rng=0)
+    assert exact.depth_disagreement == pytest.approx(0.0, abs=1e-4)
+    behind = observation_metrics(depth, K, [mask], [_box(Z_FRONT + 0.01, 0.6)], n_samples=1000, rng=0)
+    assert behind.depth_disagreement == pytest.approx(0.01, abs=5e-4)
+    assert behind.depth_disagreement_per_object == pytest.approx((behind.depth_disagreement,))
+    # A mesh that covers none of the mask: every pixel is a miss, counted at the truncation.
+    aside = observation_metrics(depth, K, [mask], [_box(Z_FRONT, 0.6, half=0.02, xy=(0.3, 0.3))], n_samples=1000,
+                                depth_truncation=0.02, rng=0)
+    assert aside.depth_disagreement == pytest.approx(0.02)
+    assert "depth_disagreement" in behind.as_dict()
