@@ -20,6 +20,9 @@ from typing import Literal
 
 from scenecomplete.errors import BackendUnavailable, ConfigError
 
+NOT_IMPORTABLE = "not importable"
+"""The ``detail`` of a failed package check (the doctor lists a backend's missing packages on one line)."""
+
 Aspect = Literal["package", "weights", "device", "endpoint"]
 ASPECTS: tuple[Aspect, ...] = ("package", "weights", "device", "endpoint")
 

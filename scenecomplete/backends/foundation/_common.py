@@ -29,6 +29,7 @@ from __future__ import annotations
 import gc
 import hashlib
 import importlib
+import importlib.metadata
 import json
 import logging
 import os
@@ -47,6 +48,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Literal, TypeVar
 from pydantic import Field
 
 from scenecomplete.errors import BackendUnavailable, ConfigError
+from scenecomplete.stages.checks import NOT_IMPORTABLE, Check, probe
 from scenecomplete.stages.registry import BackendConfig
 
 if TYPE_CHECKING:
@@ -78,6 +80,22 @@ def require(module: str, *, backend: str, hint: str = INSTALL_HINT) -> ModuleTyp
         raise BackendUnavailable(
             f"the {backend} backend needs the {module!r} package ({error}); install it with: {hint}"
         ) from error
+
+
+def package_check(module: str, *, backend: str, hint: str = INSTALL_HINT) -> Check:
+    """Whether ``module`` imports here, with its version: a doctor row (``fix`` is ``hint``)."""
+    try:
+        imported = importlib.import_module(module)
+    except ImportError as error:
+        return Check("package", module, False, f"{NOT_IMPORTABLE} ({error}) for {backend}", hint)
+    top = module.split(".")[0]
+    version = getattr(sys.modules.get(top), "__version__", None) or getattr(imported, "__version__", None)
+    if version is None:
+        try:
+            version = importlib.metadata.version(top)
+        except importlib.metadata.PackageNotFoundError:
+            version = "version unknown"
+    return Check("package", module, True, str(version))
 
 
 # ---------------------------------------------------------------------------- device and dtype
@@ -145,7 +163,12 @@ class Weights:
         what: a few words for messages ("Grounding DINO").
         markers: files a complete folder holds (``config.json`` for a transformers model,
             ``model_index.json`` for a diffusers pipeline); the first is looked up in the HF cache.
-        how_to_get: instructions for weights not on the hub (replaces the download command).
+        how_to_get: instructions for weights not on the hub (replaces the download command);
+            ``scenecomplete models fetch`` prints them instead of downloading.
+        revision: the hub revision ``models fetch`` downloads (a branch, tag or commit); the
+            commit it resolved to is recorded beside the files, and a lock file replays it.
+        include: the files ``models fetch`` takes (glob patterns; ``a|b``: the first alternative
+            that matches any file of the repository); empty: every file.
     """
 
     hf_id: str
@@ -153,12 +176,25 @@ class Weights:
     what: str
     markers: tuple[str, ...] = ("config.json",)
     how_to_get: str | None = None
+    revision: str = "main"
+    include: tuple[str, ...] = ()
 
     def download_command(self, target: str | os.PathLike[str]) -> str:
-        return self.how_to_get or f"huggingface-cli download {self.hf_id} --local-dir {target}"
+        if self.how_to_get:
+            return self.how_to_get
+        files = "".join(f" --include '{pattern.split('|')[0]}'" for pattern in self.include)
+        return f"huggingface-cli download {self.hf_id}{files} --local-dir {target}"
 
     def complete(self, path: Path) -> bool:
         return path.is_dir() and all((path / marker).exists() for marker in self.markers)
+
+
+TRANSFORMERS_FILES = ("*.json", "*.txt", "*.safetensors")
+"""What ``models fetch`` takes of a transformers model repository: configs, tokenizers, safetensors
+weights (not the original framework's checkpoints many repositories also hold)."""
+DIFFUSERS_FILES = ("model_index.json", "*/*.json", "*/*.txt", "*/diffusion_pytorch_model.safetensors|*/diffusion_pytorch_model.bin",
+                   "*/model.safetensors|*/pytorch_model.bin")
+"""A diffusers pipeline repository's components, full precision, safetensors where the repository has them."""
 
 
 def _hf_cache_dir() -> str | None:
@@ -297,6 +333,17 @@ class TorchBackendConfig(BackendConfig):
     """
 
     weights: ClassVar[dict[str, Weights]] = {}
+    packages: ClassVar[tuple[str, ...]] = ("torch",)
+    """Modules the backend imports (checked by ``doctor``; the install hint is :data:`INSTALL_HINT`)."""
+    install_hint: ClassVar[str] = INSTALL_HINT
+    """How to install ``packages``."""
+    manual_setup: ClassVar[tuple[str, ...]] = ()
+    """Shell commands for what ``models fetch`` cannot download (a code clone); ``{dir}`` is its folder."""
+    cuda_only: ClassVar[bool] = False
+    """The backend's code runs on CUDA only (a CPU here is a failed device check, not a slow run)."""
+    gpu_need_gib: ClassVar[float] = 2.0
+    """GPU memory the backend needs, GiB, for the doctor's device check: an estimate from its models'
+    parameter counts in float16 plus working memory, until scripts/gpu_smoke.py has measured it."""
 
     device: str = Field(
         default="auto",
@@ -343,6 +390,47 @@ class TorchBackendConfig(BackendConfig):
         for name in ("device", *self.weights):
             params.pop(name, None)
         return params
+
+
+    # -- what ``scenecomplete doctor`` and the run preflight check
+
+    def needed_weights(self) -> dict[str, Weights]:
+        """The weights folders this configuration reads, by field (all of ``weights`` by default)."""
+        return dict(self.weights)
+
+    def checks(self) -> list[Check]:
+        """One check per package, per weights folder, and one for the device (see ``stages.checks``)."""
+        backend = f"{self.stage}.{self.name}"
+        found = [package_check(module, backend=backend, hint=self.install_hint) for module in self.packages]
+        found += [self._weights_check(field, spec) for field, spec in self.needed_weights().items()]
+        return [*found, probe("device", "device", self._device_found)]
+
+    def _weights_check(self, field: str, spec: Weights) -> Check:
+        def found() -> str:
+            path = self.weights_path(field)
+            return f"{path} (digest {weights_digest(path)})"
+
+        return probe("weights", f"{spec.what} ({field})", found)
+
+    def _device_found(self) -> str:
+        device = self.torch_device()
+        if not device.startswith("cuda"):
+            if self.cuda_only:
+                raise BackendUnavailable(
+                    f"{self.stage}.{self.name} runs on CUDA only and no CUDA device is visible here (device {self.device!r});"
+                    " run it on a machine with an NVIDIA GPU and a CUDA build of torch"
+                )
+            return f"{device} (no CUDA device visible: runs, slowly)" if self.device == "auto" else device
+        import torch
+
+        index = torch.device(device).index or 0
+        free, total = (value / 2**30 for value in torch.cuda.mem_get_info(index))
+        if free < self.gpu_need_gib:
+            raise BackendUnavailable(
+                f"{device} has {free:.1f} GiB free of {total:.1f} GiB; {self.stage}.{self.name} needs about"
+                f" {self.gpu_need_gib:.0f} GiB: stop what else runs on it, or choose another device ({self.stage}.device)"
+            )
+        return f"{device} ({torch.cuda.get_device_name(index)}): {free:.1f} of {total:.1f} GiB free, needs ~{self.gpu_need_gib:.0f}"
 
 
 def find_local_dir(

@@ -33,6 +33,7 @@ import numpy as np
 from pydantic import Field
 
 from scenecomplete.backends.foundation._common import (
+    TRANSFORMERS_FILES,
     TorchBackendConfig,
     Weights,
     image_normalisation,
@@ -67,7 +68,11 @@ class Dinov2ScaleConfig(TorchBackendConfig):
     stage: ClassVar[str] = "scale"
     name: ClassVar[str] = "dinov2"
     version: ClassVar[str] = "1"
-    weights: ClassVar[dict[str, Weights]] = {"dinov2_dir": Weights("facebook/dinov2-small", "dinov2-small", "DINOv2")}
+    weights: ClassVar[dict[str, Weights]] = {
+        "dinov2_dir": Weights("facebook/dinov2-small", "dinov2-small", "DINOv2", include=TRANSFORMERS_FILES)
+    }
+    packages: ClassVar[tuple[str, ...]] = ("torch", "transformers")
+    gpu_need_gib: ClassVar[float] = 1.0  # ViT-S/14 (22 M), two 448 px crops
 
     dinov2_dir: str | None = Field(
         default=None, description="Local DINOv2 folder (None: $SCENECOMPLETE_WEIGHTS_DIR/dinov2-small or the HF cache)."

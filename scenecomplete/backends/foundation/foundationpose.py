@@ -67,6 +67,7 @@ from scenecomplete.backends.foundation._common import (
 )
 from scenecomplete.errors import BackendUnavailable, InputError
 from scenecomplete.model import Pose
+from scenecomplete.stages.checks import Check, probe
 from scenecomplete.stages.contracts import GenerationInput, Registration
 from scenecomplete.stages.pose_scoring import PoseScoring, score_pose
 
@@ -106,6 +107,16 @@ class FoundationPoseConfig(TorchBackendConfig):
     name: ClassVar[str] = "foundationpose"
     version: ClassVar[str] = "1"
     weights: ClassVar[dict[str, Weights]] = {}  # in the clone: see weights_dirs()
+    packages: ClassVar[tuple[str, ...]] = ("torch", "nvdiffrast")
+    install_hint: ClassVar[str] = CLONE_HELP
+    manual_setup: ClassVar[tuple[str, ...]] = (
+        "git clone https://github.com/NVlabs/FoundationPose {dir}/FoundationPose",
+        "cd {dir}/FoundationPose && bash build_all.sh   # its C++/CUDA extensions (needs CUDA, pytorch3d, nvdiffrast)",
+        f"# its weights: from the Google Drive folder its README links, into {{dir}}/FoundationPose/weights/{REFINER_RUN}/"
+        f" and .../weights/{SCORER_RUN}/ (config.yml and model_best.pth each)",
+    )
+    cuda_only: ClassVar[bool] = True
+    gpu_need_gib: ClassVar[float] = 4.0  # scorer + refiner networks and its batched hypothesis renders
 
     repo_dir: str | None = Field(
         default=None, description="The FoundationPose clone (built, weights under weights/; None: $SCENECOMPLETE_WEIGHTS_DIR/FoundationPose)."
@@ -146,6 +157,13 @@ class FoundationPoseConfig(TorchBackendConfig):
     def weights_dirs(self) -> dict[str, Path]:
         repo = self.repo_path()
         return {"refiner": repo / "weights" / REFINER_RUN, "scorer": repo / "weights" / SCORER_RUN}
+
+    def checks(self) -> list[Check]:
+        def weights_found() -> str:
+            return ", ".join(f"{run} {path} (digest {weights_digest(path)})" for run, path in self.weights_dirs().items())
+
+        clone = probe("package", "FoundationPose clone (code, weights/)", lambda: str(self.repo_path()))
+        return [clone, *super().checks(), probe("weights", "FoundationPose refiner and scorer", weights_found)]
 
     def scoring(self) -> PoseScoring:
         """The pose score's parameters: these fields, the classical registrar's free-space terms."""

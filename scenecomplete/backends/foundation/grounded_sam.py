@@ -33,6 +33,7 @@ import numpy as np
 from pydantic import Field
 
 from scenecomplete.backends.foundation._common import (
+    TRANSFORMERS_FILES,
     TorchBackendConfig,
     Weights,
     image_normalisation,
@@ -62,9 +63,13 @@ class GroundedSam2Config(TorchBackendConfig):
     name: ClassVar[str] = "grounded_sam2"
     version: ClassVar[str] = "1"
     weights: ClassVar[dict[str, Weights]] = {
-        "grounding_dino_dir": Weights("IDEA-Research/grounding-dino-tiny", "grounding-dino-tiny", "Grounding DINO"),
-        "sam2_dir": Weights("facebook/sam2.1-hiera-large", "sam2.1-hiera-large", "SAM 2"),
+        "grounding_dino_dir": Weights(
+            "IDEA-Research/grounding-dino-tiny", "grounding-dino-tiny", "Grounding DINO", include=TRANSFORMERS_FILES
+        ),
+        "sam2_dir": Weights("facebook/sam2.1-hiera-large", "sam2.1-hiera-large", "SAM 2", include=TRANSFORMERS_FILES),
     }
+    packages: ClassVar[tuple[str, ...]] = ("torch", "transformers")
+    gpu_need_gib: ClassVar[float] = 4.0  # Grounding DINO-T (172 M) + SAM 2.1 Hiera-L (224 M), float16, 1280x720 frames
 
     grounding_dino_dir: str | None = Field(
         default=None,

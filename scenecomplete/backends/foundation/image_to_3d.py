@@ -13,15 +13,8 @@ Shared steps (:class:`ImageTo3DGenerator`):
    and Hunyuan3D-2's ``ImageProcessorV2`` produce from a background-removed photo).
 2. **Model**: :meth:`ImageTo3DGenerator.reconstruct` (one per model, below), seeded through a
    ``torch.Generator`` on the model's device.
-3. **Closing** (:func:`make_watertight`): generated meshes are usually closed but may carry
-   floaters, small holes or non-manifold edges. Ladder, first success wins: clean; drop
-   components below ``min_component_share`` of the surface area; ``as_is`` (one closed shell),
-   ``union`` (several closed shells: manifold3d boolean union), ``close_holes`` (PyMeshLab
-   non-manifold repair and hole closing), ``voxel_wrap`` (occupancy on a grid of
-   ``repair_resolution`` cells along the longest side, interior filled, marching cubes; always
-   closed). Vertex colours are carried over (nearest source vertex). Above ``max_faces`` the
-   mesh is decimated (quadric edge collapse) when that keeps it closed. Every result passes
-   ``trimesh``'s ``is_watertight``.
+3. **Closing** (:func:`~scenecomplete.backends.foundation.mesh_closing.make_watertight`): the
+   raw mesh is made watertight, keeping its vertex colours.
 4. **Default view** and its pinhole camera, from the model's conventions (below).
 
 **InstantMesh** (``generate.instantmesh``). Zero123++ v1.2 turns the image into six views
@@ -43,18 +36,16 @@ encoder sees the object re-centred with a 15 % border, so a 30 degree camera at 
 a unit-radius object at about the input's size. The shape model has no colours; the mesh is
 grey.
 
-Both conventions are written from the models' code, not measured on their real weights (none
-are available where this was written): ``docs/foundation.md`` says how to check them.
-"""
+Both conventions are read from the models' code; ``docs/foundation.md`` says how to check them."""
 
 from __future__ import annotations
 
 import importlib
 import importlib.util
 import logging
-import sys
+import os
+from dataclasses import replace
 from pathlib import Path
-from types import ModuleType
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import cv2
@@ -63,6 +54,8 @@ import trimesh
 from pydantic import Field
 
 from scenecomplete.backends.foundation._common import (
+    DIFFUSERS_FILES,
+    WEIGHTS_ROOT_ENV,
     TorchBackendConfig,
     Weights,
     find_local_dir,
@@ -70,15 +63,17 @@ from scenecomplete.backends.foundation._common import (
     release,
     require,
 )
-from scenecomplete.errors import BackendUnavailable, SceneCompleteError
-from scenecomplete.geometry.repair import (
-    close_holes,
-    is_closed,
-    manifold_union,
-    outward,
+from scenecomplete.backends.foundation.instantmesh_code import (
+    INSTANTMESH_CLONE,
+    file_digest,
+    import_instantmesh,
+    torch_load,
 )
+from scenecomplete.backends.foundation.mesh_closing import GenerationError, make_watertight
+from scenecomplete.errors import BackendUnavailable
 from scenecomplete.geometry.transforms import look_at, rigid_inverse
 from scenecomplete.model import CameraIntrinsics, Pose
+from scenecomplete.stages.checks import Check, probe
 from scenecomplete.stages.contracts import AmodalView, GeneratedShape, GenerationInput
 from scenecomplete.stages.shared import bounding_box
 
@@ -87,9 +82,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-
-class GenerationError(SceneCompleteError, RuntimeError):
-    """The model ran but produced no usable surface (empty or degenerate)."""
 
 
 # ---------------------------------------------------------------------------- input image
@@ -148,135 +140,6 @@ def hunyuan3d_view(elevation_deg: float, azimuth_deg: float, distance: float) ->
     return rigid_inverse(look_at(position, np.zeros(3), np.array([0.0, 1.0, 0.0])))
 
 
-# ---------------------------------------------------------------------------- closing
-
-
-def _clean(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    colours = _vertex_colours(mesh)
-    cleaned = trimesh.Trimesh(
-        vertices=np.asarray(mesh.vertices, dtype=np.float64),
-        faces=np.asarray(mesh.faces),
-        vertex_colors=colours,
-        process=True,
-        validate=True,
-    )
-    cleaned.update_faces(cleaned.unique_faces())
-    cleaned.remove_unreferenced_vertices()
-    return cleaned
-
-
-def _vertex_colours(mesh: trimesh.Trimesh) -> np.ndarray | None:
-    if getattr(mesh.visual, "kind", None) == "vertex":
-        return np.asarray(mesh.visual.vertex_colors)
-    if getattr(mesh.visual, "kind", None) in ("face", "texture"):
-        return np.asarray(mesh.visual.to_color().vertex_colors)
-    return None
-
-
-def _carry_colours(target: trimesh.Trimesh, source: trimesh.Trimesh, colours: np.ndarray | None) -> trimesh.Trimesh:
-    """Give ``target`` the colour of the nearest ``source`` vertex (a repair that rebuilt the
-    surface loses them, and the scale stage matches the render's appearance)."""
-    if colours is None or len(target.vertices) == 0:
-        return target
-    from scipy.spatial import cKDTree
-
-    _, nearest = cKDTree(np.asarray(source.vertices)).query(np.asarray(target.vertices))
-    target.visual = trimesh.visual.ColorVisuals(target, vertex_colors=colours[nearest])
-    return target
-
-
-def _voxel_wrap(mesh: trimesh.Trimesh, resolution: int) -> trimesh.Trimesh:
-    """Closed surface of ``mesh``'s filled occupancy on a grid of ``resolution`` cells along its
-    longest side (open sheets become one cell thick)."""
-    from scipy import ndimage
-    from skimage.measure import marching_cubes
-
-    pitch = float(np.max(mesh.extents)) / resolution
-    grid = mesh.voxelized(pitch)
-    occupied = np.pad(grid.matrix, 2)
-    outside = ndimage.label(~occupied)[0]
-    solid = occupied | (outside != outside[0, 0, 0])
-    # A binary field puts ambiguous saddles exactly on the iso-level (non-manifold edges); a
-    # slight blur breaks those ties.
-    field = ndimage.gaussian_filter(solid.astype(np.float32), sigma=0.7)
-    vertices, faces, _, _ = marching_cubes(field, level=0.5, allow_degenerate=False)
-    vertices = (vertices - 2.0) @ grid.transform[:3, :3].T + grid.transform[:3, 3]
-    wrapped = trimesh.Trimesh(vertices, faces[:, ::-1], process=True)
-    trimesh.repair.fix_normals(wrapped)
-    return outward(wrapped)
-
-
-def _decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
-    import pymeshlab
-
-    meshset = pymeshlab.MeshSet()
-    meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(mesh.vertices), face_matrix=np.asarray(mesh.faces)))
-    meshset.meshing_decimation_quadric_edge_collapse(
-        targetfacenum=int(max_faces), preservenormal=True, preservetopology=True, planarquadric=True
-    )
-    current = meshset.current_mesh()
-    reduced = trimesh.Trimesh(current.vertex_matrix(), current.face_matrix(), process=True)
-    return outward(reduced) if is_closed(outward(reduced)) else mesh
-
-
-def make_watertight(
-    mesh: trimesh.Trimesh,
-    *,
-    min_component_share: float = 0.02,
-    resolution: int = 128,
-    max_faces: int = 50000,
-) -> tuple[trimesh.Trimesh, str]:
-    """Close a generated mesh (the ladder of the module docstring, step 3).
-
-    Args:
-        mesh: the model's raw output, any scale.
-        min_component_share: components with less than this share of the total surface area
-            are floaters and are dropped (the largest is always kept).
-        resolution: voxel-wrap grid cells along the longest side.
-        max_faces: decimation target above which the result is simplified.
-
-    Returns:
-        ``(closed_mesh, method)``: ``closed_mesh.is_watertight`` holds, normals point outward,
-        vertex colours are kept; ``method`` names the step that closed it.
-    """
-    if len(mesh.faces) == 0:
-        raise GenerationError("the model returned an empty mesh")
-    colours = _vertex_colours(mesh)
-    source = mesh
-    cleaned = _clean(mesh)
-    components = cleaned.split(only_watertight=False)
-    if not components:
-        raise GenerationError("the model's mesh has no non-degenerate face")
-    total = sum(c.area for c in components)
-    largest = max(components, key=lambda c: c.area)
-    kept = [c for c in components if c is largest or c.area >= min_component_share * total]
-
-    def done(result: trimesh.Trimesh, method: str) -> tuple[trimesh.Trimesh, str]:
-        if len(result.faces) > max_faces:
-            result = _decimate(result, max_faces)
-        if not result.is_watertight:  # pragma: no cover - every step above returns closed meshes
-            raise GenerationError(f"{method} left the mesh open")
-        return _carry_colours(result, source, colours), method
-
-    if all(is_closed(outward(c)) for c in kept):
-        if len(kept) == 1:
-            return done(kept[0], "as_is")
-        try:
-            union = outward(manifold_union(kept))
-            if is_closed(union):
-                return done(union, "union")
-        except ValueError as error:
-            log.debug("manifold3d union failed (%s); trying the generic repairs", error)
-    candidate = trimesh.util.concatenate(kept) if len(kept) > 1 else kept[0]
-    try:
-        closed = outward(close_holes(candidate))
-        if is_closed(closed) and len(closed.split(only_watertight=False)) == 1:
-            return done(closed, "close_holes")
-    except Exception as error:  # noqa: BLE001 - PyMeshLab raises its own types; the wrap always works
-        log.debug("PyMeshLab repair failed (%s); voxel-wrapping", error)
-    return done(_voxel_wrap(candidate, resolution), "voxel_wrap")
-
-
 # ---------------------------------------------------------------------------- shared backend
 
 
@@ -331,12 +194,6 @@ class ImageTo3DGenerator:
 
 # ---------------------------------------------------------------------------- InstantMesh
 
-INSTANTMESH_CLONE = (
-    "InstantMesh is not on PyPI: `git clone https://github.com/TencentARC/InstantMesh` and set "
-    "InstantMeshConfig.repo_dir to the clone. Install the packages its model code imports (not its "
-    "requirements.txt wholesale, which pins old diffusers/transformers): omegaconf einops PyMCubes xatlas "
-    "plyfile, and nvdiffrast (pip install git+https://github.com/NVlabs/nvdiffrast, needs CUDA)"
-)
 INSTANTMESH_CKPTS = (
     "On a machine with network: huggingface-cli download TencentARC/InstantMesh diffusion_pytorch_model.bin "
     "{ckpt}.ckpt --local-dir <ckpt_dir> (the clone's ckpts/ folder is the default)"
@@ -350,10 +207,21 @@ class InstantMeshConfig(ImageTo3DConfig):
     name: ClassVar[str] = "instantmesh"
     version: ClassVar[str] = "1"
     weights: ClassVar[dict[str, Weights]] = {
-        "zero123plus_dir": Weights("sudo-ai/zero123plus-v1.2", "zero123plus-v1.2", "Zero123++ v1.2"),
-        "dino_dir": Weights("facebook/dino-vitb16", "dino-vitb16", "DINO ViT-B/16 (InstantMesh's image encoder)"),
-        "ckpt_dir": Weights("TencentARC/InstantMesh", "InstantMesh", "InstantMesh checkpoints"),
+        "zero123plus_dir": Weights("sudo-ai/zero123plus-v1.2", "zero123plus-v1.2", "Zero123++ v1.2", ("model_index.json",),
+                                   include=DIFFUSERS_FILES),
+        # Only its configs: the encoder's weights are in InstantMesh's checkpoint.
+        "dino_dir": Weights("facebook/dino-vitb16", "dino-vitb16", "DINO ViT-B/16 (InstantMesh's image encoder)",
+                            include=("config.json", "preprocessor_config.json")),
+        "ckpt_dir": Weights("TencentARC/InstantMesh", "instantmesh-ckpts", "InstantMesh checkpoints", ("diffusion_pytorch_model.bin",)),
     }
+    packages: ClassVar[tuple[str, ...]] = ("torch", "diffusers", "omegaconf", "einops", "xatlas", "nvdiffrast")
+    install_hint: ClassVar[str] = INSTANTMESH_CLONE
+    manual_setup: ClassVar[tuple[str, ...]] = (
+        "git clone https://github.com/TencentARC/InstantMesh {dir}/InstantMesh",
+        "pip install omegaconf einops PyMCubes xatlas plyfile git+https://github.com/NVlabs/nvdiffrast",
+    )
+    cuda_only: ClassVar[bool] = True
+    gpu_need_gib: ClassVar[float] = 16.0  # Zero123++ (~1 B, float16) + the LRM (~0.5 B, float32) and FlexiCubes
 
     repo_dir: str | None = Field(default=None, description="The InstantMesh clone (its src/, zero123plus/ and configs/).")
     model: Literal["instant-mesh-large", "instant-mesh-base"] = Field(
@@ -361,7 +229,7 @@ class InstantMeshConfig(ImageTo3DConfig):
     )
     ckpt_dir: str | None = Field(
         default=None,
-        description="Folder with diffusion_pytorch_model.bin and <model>.ckpt (None: <repo_dir>/ckpts).",
+        description="Folder with diffusion_pytorch_model.bin and <model>.ckpt (None: $SCENECOMPLETE_WEIGHTS_DIR/instantmesh-ckpts if there, else <repo_dir>/ckpts).",
     )
     zero123plus_dir: str | None = Field(
         default=None, description="Diffusers folder of sudo-ai/zero123plus-v1.2 (None: $SCENECOMPLETE_WEIGHTS_DIR/zero123plus-v1.2)."
@@ -400,7 +268,8 @@ class InstantMeshConfig(ImageTo3DConfig):
     def weights_path(self, field: str) -> Path:
         spec = self.weights[field]
         if field == "ckpt_dir":
-            value = self.ckpt_dir or str(self.repo_path() / "ckpts")
+            fetched = Path(os.environ.get(WEIGHTS_ROOT_ENV) or "/nonexistent").expanduser() / spec.folder  # `models fetch`'s
+            value = self.ckpt_dir or str(fetched if fetched.is_dir() else self.repo_path() / "ckpts")
             markers: tuple[str, ...] = ("diffusion_pytorch_model.bin", f"{self.model.replace('-', '_')}.ckpt")
             how = INSTANTMESH_CKPTS.format(ckpt=self.model.replace("-", "_"))
         elif field == "zero123plus_dir":
@@ -415,9 +284,16 @@ class InstantMeshConfig(ImageTo3DConfig):
             value, owner=f"InstantMeshConfig.{field}", folder=spec.folder, markers=markers, what=spec.what, how_to_get=how
         )
 
+    def needed_weights(self) -> dict[str, Weights]:
+        checkpoints = ("diffusion_pytorch_model.bin", f"{self.model.replace('-', '_')}.ckpt")
+        return {**self.weights, "ckpt_dir": replace(self.weights["ckpt_dir"], include=checkpoints)}
+
+    def checks(self) -> list[Check]:
+        return [probe("package", "InstantMesh code (clone)", lambda: str(self.repo_path())), *super().checks()]
+
     def key_version(self) -> str:
         # The model's architecture is its config file in the clone: hash it with the weights.
-        config_digest = _file_digest(self.repo_path() / "configs" / f"{self.model}.yaml")
+        config_digest = file_digest(self.repo_path() / "configs" / f"{self.model}.yaml")
         return f"{super().key_version()}+config.{config_digest}"
 
     def key_params(self) -> dict[str, Any]:
@@ -428,65 +304,6 @@ class InstantMeshConfig(ImageTo3DConfig):
 
     def uses_gpu(self) -> bool:
         return True  # FlexiCubes and nvdiffrast run on CUDA only
-
-
-def _file_digest(path: Path) -> str:
-    """16-hex-digit SHA-256 of one small file (a model config)."""
-    import hashlib
-
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-
-
-def import_instantmesh(repo: Path) -> ModuleType:
-    """InstantMesh's ``src`` package, imported from the clone at ``repo``.
-
-    InstantMesh's code imports itself as the top-level package ``src`` (``src.models...``,
-    ``instantiate_from_config("src.models.lrm_mesh.InstantMesh")``), so it is registered under
-    that name, from its file location, without touching ``sys.path``. A different ``src``
-    already imported is an error rather than a silent mix. A failing import (a dependency of
-    InstantMesh missing) leaves nothing registered.
-    """
-    package_dir = (repo / "src").resolve()
-    existing = sys.modules.get("src")
-    if existing is not None:
-        where = Path(getattr(existing, "__file__", "") or "").resolve().parent
-        if where != package_dir:
-            raise BackendUnavailable(
-                f"a different top-level package named 'src' is already imported (from {where}); InstantMesh's code "
-                f"needs that name for {package_dir}. Run InstantMesh in a process that does not import the other one."
-            )
-        return existing
-    spec = importlib.util.spec_from_file_location(
-        "src", package_dir / "__init__.py", submodule_search_locations=[str(package_dir)]
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["src"] = module
-    try:
-        spec.loader.exec_module(module)
-        for name in ("src.utils.train_util", "src.utils.camera_util", "src.models.lrm_mesh"):
-            importlib.import_module(name)
-    except ImportError as error:
-        for name in [n for n in sys.modules if n == "src" or n.startswith("src.")]:
-            del sys.modules[name]
-        raise BackendUnavailable(f"InstantMesh's code in {repo} could not be imported: {error}. {INSTANTMESH_CLONE}") from error
-    return module
-
-
-def _torch_load(path: Path, allow_pickle: bool) -> Any:
-    import pickle
-
-    import torch
-
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as error:
-        if not allow_pickle:
-            raise BackendUnavailable(
-                f"{path} holds more than tensors and would need full unpickling, which runs code from the file; "
-                "if you trust it, set allow_pickle_checkpoints=True"
-            ) from error
-        return torch.load(path, map_location="cpu", weights_only=False)
 
 
 class InstantMeshGenerator(ImageTo3DGenerator):
@@ -543,7 +360,7 @@ class InstantMeshGenerator(ImageTo3DGenerator):
         # The encoder's config comes from a local folder, never the hub; its weights are in the checkpoint.
         conf.model_config.params.encoder_model_name = str(cfg.weights_path("dino_dir"))
         lrm = train_util.instantiate_from_config(conf.model_config)
-        state = _torch_load(ckpt_dir / f"{cfg.model.replace('-', '_')}.ckpt", cfg.allow_pickle_checkpoints)["state_dict"]
+        state = torch_load(ckpt_dir / f"{cfg.model.replace('-', '_')}.ckpt", cfg.allow_pickle_checkpoints)["state_dict"]
         prefix = "lrm_generator."
         lrm.load_state_dict({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}, strict=True)
         # The LRM stays float32 (upstream runs it so; FlexiCubes' extraction needs the precision).
@@ -559,7 +376,7 @@ class InstantMeshGenerator(ImageTo3DGenerator):
         )
         pipe.scheduler = EulerAncestralDiscreteScheduler.from_config(pipe.scheduler.config, timestep_spacing="trailing")
         # InstantMesh's fine-tuned Zero123++ UNet renders white backgrounds.
-        pipe.unet.load_state_dict(_torch_load(ckpt_dir / "diffusion_pytorch_model.bin", cfg.allow_pickle_checkpoints), strict=True)
+        pipe.unet.load_state_dict(torch_load(ckpt_dir / "diffusion_pytorch_model.bin", cfg.allow_pickle_checkpoints), strict=True)
         pipe.set_progress_bar_config(disable=True)
         pipe = pipe.to(device)
         cameras = camera_util.get_zero123plus_input_cameras(batch_size=1, radius=cfg.input_radius).to(device)
@@ -619,6 +436,9 @@ class Hunyuan3DConfig(ImageTo3DConfig):
     weights: ClassVar[dict[str, Weights]] = {
         "model_dir": Weights("tencent/Hunyuan3D-2", "Hunyuan3D-2", "Hunyuan3D-2 shape model"),
     }
+    packages: ClassVar[tuple[str, ...]] = ("torch", "hy3dgen.shapegen")
+    install_hint: ClassVar[str] = HY3DGEN_INSTALL
+    gpu_need_gib: ClassVar[float] = 8.0  # the DiT (1.1 B, float16) and the shape VAE's decoding chunks
 
     model_dir: str | None = Field(
         default=None, description="Folder of tencent/Hunyuan3D-2 (None: $SCENECOMPLETE_WEIGHTS_DIR/Hunyuan3D-2)."
@@ -637,6 +457,10 @@ class Hunyuan3DConfig(ImageTo3DConfig):
 
     def build(self) -> Hunyuan3DGenerator:
         return Hunyuan3DGenerator(self)
+
+    def needed_weights(self) -> dict[str, Weights]:
+        files = (f"{self.subfolder}/config.yaml", f"{self.subfolder}/{self.checkpoint_name()}")
+        return {"model_dir": replace(self.weights["model_dir"], include=files)}
 
     def checkpoint_name(self) -> str:
         return f"model.{self.variant}.safetensors" if self.variant else "model.safetensors"

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
@@ -55,15 +55,18 @@ from pydantic import Field, field_validator
 from scipy import ndimage
 
 from scenecomplete.backends.foundation._common import (
+    DIFFUSERS_FILES,
     TorchBackendConfig,
     Weights,
     find_local_dir,
     load_once,
+    package_check,
     release,
     require,
     weights_digest,
 )
 from scenecomplete.errors import BackendUnavailable
+from scenecomplete.stages.checks import Check, probe
 from scenecomplete.stages.contracts import AmodalView, SceneContext
 from scenecomplete.stages.shared import inpainting_input
 
@@ -101,11 +104,30 @@ class DiffusionInpaintConfig(TorchBackendConfig):
 
     weights: ClassVar[dict[str, Weights]] = {
         "model_dir": Weights(
-            hf_id="stabilityai/stable-diffusion-2-inpainting", folder="sd2-inpainting", what="diffusion inpainting pipeline"
+            hf_id="stabilityai/stable-diffusion-2-inpainting",
+            folder="sd2-inpainting",
+            what="diffusion inpainting pipeline",
+            markers=("model_index.json",),
+            include=DIFFUSERS_FILES,
         ),
         # BrushNet's checkpoints are distributed from its README (not the Hugging Face hub).
-        "brushnet_dir": Weights(hf_id="TencentARC/BrushNet", folder="brushnet", what="BrushNet"),
+        "brushnet_dir": Weights(hf_id="TencentARC/BrushNet", folder="brushnet", what="BrushNet", how_to_get=BRUSHNET_WEIGHTS),
     }
+    packages: ClassVar[tuple[str, ...]] = ("torch", "diffusers", "transformers")
+    gpu_need_gib: ClassVar[float] = 6.0  # SD 2 inpainting (UNet 865 M + OpenCLIP-H 340 M + VAE 84 M), float16, 512 px
+
+    def needed_weights(self) -> dict[str, Weights]:
+        if self.architecture != "brushnet":
+            return {"model_dir": self.weights["model_dir"]}
+        base = replace(self.weights["model_dir"], folder="brushnet-base", how_to_get=BRUSHNET_WEIGHTS)
+        return {"model_dir": base, "brushnet_dir": self.weights["brushnet_dir"]}
+
+    def checks(self) -> list[Check]:
+        found = super().checks()
+        if self.lora_dir is not None:
+            found.append(package_check("peft", backend="inpaint.diffusion (LoRA)"))
+            found.append(probe("weights", "LoRA adapter (lora_dir)", lambda: str(self.lora_path())))
+        return found
 
     architecture: Literal["sd_inpaint", "brushnet"] = Field(
         default="sd_inpaint", description="Model family: a diffusers inpainting pipeline, or BrushNet (needs its diffusers fork)."

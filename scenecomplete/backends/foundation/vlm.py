@@ -30,6 +30,7 @@ import logging
 import os
 import random
 import re
+import socket
 import threading
 import time
 from pathlib import Path
@@ -38,8 +39,10 @@ from typing import Any, ClassVar
 import numpy as np
 from pydantic import Field, SecretStr
 
-from scenecomplete.errors import SceneCompleteError, TransientError
+from scenecomplete.backends.foundation._common import package_check
+from scenecomplete.errors import BackendUnavailable, SceneCompleteError, TransientError
 from scenecomplete.model import ObjectPrompt, RGBDFrame
+from scenecomplete.stages.checks import Check, probe
 from scenecomplete.stages.registry import BackendConfig
 
 log = logging.getLogger(__name__)
@@ -60,6 +63,20 @@ class VlmResponseError(SceneCompleteError, RuntimeError):
 
 class VlmTransientError(TransientError):
     """Rate limits, server errors or connection failures outlasted the retries."""
+
+
+class VlmUnreachable(BackendUnavailable):
+    """The server's host name does not resolve: a set-up problem, not retried (a retry resolves no better)."""
+
+
+PROBE_TIMEOUT_S = 5.0
+"""Longest wait of the doctor's one request to the server (its model list)."""
+NO_VLM_HINT = (
+    "point SCENECOMPLETE_VLM_BASE_URL (or enumerate.base_url) at a reachable OpenAI-compatible server, such as a local"
+    " vLLM or Ollama (docs/foundation.md), or run --profile foundation-offline, which needs no VLM"
+)
+_UNKNOWN_HOST = ("name or service not known", "nodename nor servname", "no address associated with hostname",
+                 "getaddrinfo failed")
 
 
 class VlmEnumerateConfig(BackendConfig):
@@ -107,6 +124,10 @@ class VlmEnumerateConfig(BackendConfig):
 
     def build(self) -> VlmEnumerator:
         return VlmEnumerator(self)
+
+    def checks(self) -> list[Check]:
+        client = package_check("httpx", backend="enumerate.vlm", hint="pip install httpx")
+        return [client, probe("endpoint", "VLM server", lambda: self.build().probe())]
 
     def resolved_model(self) -> str:
         return self.model or os.environ.get("SCENECOMPLETE_VLM_MODEL") or DEFAULT_MODEL
@@ -190,6 +211,40 @@ class VlmEnumerator:
 
     # ------------------------------------------------------------------------ HTTP
 
+    def probe(self) -> str:
+        """One cheap request (the server's model list, a short timeout): reachable, authorised, serving
+        the model? What was found, or :class:`BackendUnavailable` saying what to do."""
+        import httpx
+
+        url = f"{self.config.resolved_base_url()}/models"
+        try:
+            response = httpx.get(url, headers=self._headers(), timeout=min(self.config.timeout_s, PROBE_TIMEOUT_S))
+        except httpx.TransportError as error:
+            raise BackendUnavailable(f"{url} is unreachable ({type(error).__name__}: {error}); {NO_VLM_HINT}") from error
+        key = "an API key" if self._api_key else "no API key"
+        if response.status_code in (401, 403):
+            raise BackendUnavailable(
+                f"{url} refused {key} (HTTP {response.status_code}: {self._redact(_error_message(response))}); set "
+                "SCENECOMPLETE_VLM_API_KEY (or OPENAI_API_KEY) to a key it accepts"
+            )
+        if response.status_code == 404:  # a server without the listing: reachable, the model unchecked
+            return f"{url}: HTTP 404 (no model list); model {self.model!r} not checked; {key}"
+        if response.status_code != 200:
+            raise BackendUnavailable(f"{url}: HTTP {response.status_code}: {self._redact(_error_message(response))}")
+        try:
+            served = [str(entry["id"]) for entry in response.json().get("data", [])]
+        except (ValueError, KeyError, TypeError, AttributeError):
+            served = []
+        if served and self.model not in served:
+            raise BackendUnavailable(
+                f"{url} does not serve model {self.model!r} (it serves: {', '.join(served[:10])}); set enumerate.model or"
+                " SCENECOMPLETE_VLM_MODEL to one of them"
+            )
+        return f"{self.config.resolved_base_url()}: model {self.model!r} served; {key}"
+
+    def _headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self._api_key}"} if self._api_key else {}
+
     def _request(self, png: bytes) -> str:
         import httpx
 
@@ -211,7 +266,7 @@ class VlmEnumerator:
         }
         if self.config.max_tokens is not None:
             body["max_tokens"] = self.config.max_tokens
-        headers = {"Authorization": f"Bearer {self._api_key}"} if self._api_key else {}
+        headers = self._headers()
         attempts = self.config.max_retries + 1
         last = ""
         with httpx.Client(timeout=self.config.timeout_s) as client:
@@ -219,6 +274,8 @@ class VlmEnumerator:
                 try:
                     response = client.post(self.url, json=body, headers=headers)
                 except httpx.TransportError as error:  # connection refused, reset, timeout
+                    if _unknown_host(error):
+                        raise VlmUnreachable(f"{self.url}: the host name does not resolve ({error}); {NO_VLM_HINT}") from error
                     last = f"{type(error).__name__}: {error}"
                     wait = self._backoff(attempt, None)
                 else:
@@ -428,6 +485,23 @@ def _downscale(rgb: np.ndarray, max_side: int | None) -> np.ndarray:
     factor = max_side / max(rgb.shape[:2])
     size = (max(1, round(rgb.shape[1] * factor)), max(1, round(rgb.shape[0] * factor)))
     return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+
+
+def _unknown_host(error: BaseException) -> bool:
+    """Whether a connection failed because the host name does not exist (EAI_NONAME), anywhere in its causes.
+
+    "Temporary failure in name resolution" (EAI_AGAIN) is left to the retries: a DNS server that
+    did not answer may answer later; one that said the name does not exist will say it again.
+    """
+    seen: set[int] = set()
+    while error is not None and id(error) not in seen:
+        seen.add(id(error))
+        if isinstance(error, socket.gaierror) and error.errno == socket.EAI_NONAME:
+            return True
+        if any(marker in str(error).lower() for marker in _UNKNOWN_HOST):
+            return True
+        error = error.__cause__ or error.__context__
+    return False
 
 
 def _parse_retry_after(value: str | None) -> float | None:
