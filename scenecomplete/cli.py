@@ -173,15 +173,9 @@ def run(
     for wanted in scene or []:
         check_scene_id(wanted, "--scene")
     reader = open_dataset(input, layout, limits=pipeline.ingest.limits)
+    scene_ids = _chosen_scenes(input, reader, scene)
+    _preflight(pipeline)
     store = _open_out(out)
-    scene_ids = reader.scene_ids()
-    if scene:
-        # A mistyped id is the command's error, not a failed scene (which would get a manifest).
-        unknown = [s for s in scene if s not in set(scene_ids)]
-        if unknown:
-            raise InputError(input, f"no scene {', '.join(map(repr, unknown))} in this {reader.name} dataset "
-                                    f"({len(scene_ids)} scene(s); `scenecomplete inspect` lists them)")
-        scene_ids = list(scene)
 
     def reconstruct(scene_id: str):
         with failing_as("read"):
@@ -213,12 +207,43 @@ def run(
             raise typer.Exit(code=EXIT_INTERRUPTED) from None
     log_uri = _write_log(store, done, log_text)
     if done.failed:
-        unrecorded = [r.scene_id for r in done.failed if not r.record]
-        _say(f"{len(done.failed)} of {len(scene_ids)} scene(s) failed; each has a failed manifest at "
-             f"{store.uri('scenes')}/<scene>/manifest.json"
-             + (f" (except {', '.join(unrecorded)}, which kept an earlier good result)" if unrecorded else "")
-             + f"; this run's log: {log_uri}", "red")
+        _report_failed(store, done, len(scene_ids), log_uri)
         raise typer.Exit(code=EXIT_FAILED_SCENES)
+
+
+def _chosen_scenes(input: str, reader, scene: Optional[list[str]]) -> list[str]:
+    """The dataset's scene ids, or the ``--scene`` ones; a mistyped id is the command's error, not
+    a failed scene (which would get a manifest)."""
+    scene_ids = reader.scene_ids()
+    if not scene:
+        return scene_ids
+    unknown = [s for s in scene if s not in set(scene_ids)]
+    if unknown:
+        raise InputError(input, f"no scene {', '.join(map(repr, unknown))} in this {reader.name} dataset "
+                                f"({len(scene_ids)} scene(s); `scenecomplete inspect` lists them)")
+    return list(scene)
+
+
+def _report_failed(store, done, total: int, log_uri: str) -> None:
+    unrecorded = [r.scene_id for r in done.failed if not r.record]
+    _say(f"{len(done.failed)} of {total} scene(s) failed; each has a failed manifest at "
+         f"{store.uri('scenes')}/<scene>/manifest.json"
+         + (f" (except {', '.join(unrecorded)}, which kept an earlier good result)" if unrecorded else "")
+         + f"; this run's log: {log_uri}", "red")
+
+
+def _preflight(pipeline) -> None:
+    """Check every stage's packages, weights, device and endpoint once, before the first scene:
+    anything missing ends the command at once with the list (``scenecomplete doctor`` shows all)."""
+    from scenecomplete.pipeline.doctor import PreflightFailed, preflight
+
+    try:
+        preflight(pipeline)
+    except PreflightFailed as failed:
+        _say(f"error: {failed.headline()}:", "bold red")
+        for problem in failed.problems:
+            _say(f"  - {problem}", "red")
+        raise typer.Exit(code=EXIT_ERROR) from None
 
 
 def _pipeline_config(profile: str, seeds: Optional[int], settings: Optional[list[str]], config_file: Optional[str]):
@@ -287,6 +312,83 @@ def _write_log(store, run, log_text: io.StringIO) -> str:
 
 @app.command()
 @_one_line_errors
+def doctor(
+    profile: Annotated[str, typer.Option(help="Backend profile to check: classical, foundation, foundation-offline.")] = "classical",
+    config: Annotated[Optional[str], typer.Option(help="YAML file of per-stage backend settings (as for run).")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one setting by its dotted key (as for run).")] = None,
+) -> None:
+    """Check what the pipeline needs on this machine, one row per stage of the profile.
+
+    For each stage's backend: its packages (importable? version), its weights (found? where?
+    content digest), its device (CUDA? free memory against what the backend needs) and, for the
+    VLM, its server (one request for the model list, 5 s at most: reachable? authorised? serving
+    the model?). Exit code 0 when everything is there, 1 when something is missing (each listed
+    with what to do), 2 when the configuration itself is wrong.
+    """
+    from scenecomplete.pipeline.doctor import diagnose, problems
+    from scenecomplete.stages.checks import ASPECTS
+
+    pipeline = _pipeline_config(profile, None, set_, config)
+    diagnoses = diagnose(pipeline)
+    table = Table(title=f"{pipeline.profile} pipeline on this machine")
+    for column in ("stage", "backend", *ASPECTS):
+        table.add_column(column, overflow="fold")
+    for row in diagnoses:
+        table.add_row(row.stage, row.backend, *(row.cell(aspect) for aspect in ASPECTS))
+    stdout.print(table)
+    missing = problems(diagnoses)
+    if not missing:
+        _say(f"everything the {pipeline.profile} pipeline needs is here", out=stdout)
+        return
+    _say(f"{len(missing)} thing(s) missing; what to do:", "bold red", stdout)
+    for problem in missing:
+        _say(f"- {problem}", out=stdout)
+    raise typer.Exit(code=EXIT_FAILED_SCENES)
+
+
+models_app = typer.Typer(help="The checkpoints of a profile: fetch them into one weights folder.", no_args_is_help=True)
+app.add_typer(models_app, name="models")
+
+
+@models_app.command("fetch")
+@_one_line_errors
+def models_fetch(
+    profile: Annotated[str, typer.Option(help="Profile whose checkpoints to fetch.")] = "foundation",
+    dir: Annotated[Optional[str], typer.Option("--dir", help="Weights folder (default: $SCENECOMPLETE_WEIGHTS_DIR, else ./weights).")] = None,
+    from_: Annotated[Optional[str], typer.Option("--from", help="Copy from this mirror (a folder an earlier fetch wrote) instead of the hub.")] = None,
+    endpoint: Annotated[Optional[str], typer.Option(help="Hub URL (default: $HF_ENDPOINT, else https://huggingface.co).")] = None,
+    lock: Annotated[Optional[str], typer.Option(help="A scenecomplete-models.json from another fetch: the same commits and digests.")] = None,
+    config: Annotated[Optional[str], typer.Option(help="YAML file of per-stage backend settings (as for run).")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one setting by its dotted key (as for run).")] = None,
+) -> None:
+    """Download every checkpoint the profile's backends read, at pinned revisions, checked against digests.
+
+    Files go to DIR/<model folder>/ (the $SCENECOMPLETE_WEIGHTS_DIR layout); an interrupted fetch
+    resumes where it stopped; a file whose digest does not match is deleted and named. DIR/
+    scenecomplete-models.json records each model's commit and every file's SHA-256 (pass it as
+    --lock elsewhere for the same files). What is not on a hub (code clones, weights behind the
+    authors' links) is printed as commands to run. See docs/foundation.md.
+    """
+    from pathlib import Path
+
+    from scenecomplete.pipeline.fetch import LOCK_NAME, fetch_models
+
+    pipeline = _pipeline_config(profile, None, set_, config)
+    target = Path(dir or os.environ.get("SCENECOMPLETE_WEIGHTS_DIR") or "weights")
+    report = fetch_models(pipeline, target, endpoint=endpoint, mirror=from_, lock=lock,
+                          token=os.environ.get("HF_TOKEN"), say=lambda line: _say(line, out=stdout))
+    _say(f"{len(report.downloaded)} file(s) fetched, {len(report.present)} already there, in {len(report.fetched)} "
+         f"model folder(s); their commits and digests: {target / LOCK_NAME}", "bold", stdout)
+    for step in report.manual:
+        _say(f"{step.stage}.{step.backend} is not fetched as weights; run:", "bold", stdout)
+        for command in step.commands:
+            _say(f"  {command}", out=stdout)
+    _say(f"then: export SCENECOMPLETE_WEIGHTS_DIR={target.resolve()}  and check with: scenecomplete doctor --profile {profile}",
+         out=stdout)
+
+
+@app.command()
+@_one_line_errors
 def benchmark(
     out: Annotated[str, typer.Option("--out", help="Folder for the report, JSON and plots.")] = "benchmark-results",
     dataset: Annotated[Optional[str], typer.Option(help="A BOP or GraspNet-1B root, or upstream-layout real frames; default: the 20 generated scenes.")] = None,
@@ -329,6 +431,8 @@ def benchmark(
         raise typer.BadParameter(f"--camera must be one of {', '.join(CAMERAS)}, got {camera!r}")
     if dataset is not None and (appearance, camera) != ("flat", "oblique"):
         raise typer.BadParameter("--appearance and --camera choose a generated set; they do not apply to --dataset")
+    if "pipeline" in (method or ["pipeline"]):
+        _preflight(_pipeline_config(profile, seeds, set_, None))  # once, before the first scene
     if dataset is not None and _is_real(dataset):
         if method and set(method) != {"pipeline"}:
             raise typer.BadParameter(
