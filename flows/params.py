@@ -12,6 +12,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from scenecomplete.pipeline.config import PipelineConfig, load_pipeline_config
+from scenecomplete.pipeline.doctor import preflight
 
 
 class PipelineChoice(BaseModel):
@@ -35,9 +36,13 @@ class PipelineChoice(BaseModel):
 
 
 def resolve_config(config: PipelineConfig | PipelineChoice | None) -> PipelineConfig:
-    """A flow's ``config`` parameter as a :class:`PipelineConfig` (default: the classical profile)."""
+    """A flow's ``config`` parameter as a :class:`PipelineConfig` (default: the classical profile),
+    checked once before the flow's first scene: a missing package, weights folder or VLM server
+    fails the run at once with the whole list (``PreflightFailed``), not every scene after its
+    retries. The device is left to the workers, which may have the GPU this process lacks."""
     if config is None:
-        return load_pipeline_config()
-    if isinstance(config, PipelineChoice):
-        return config.build()
+        config = load_pipeline_config()
+    elif isinstance(config, PipelineChoice):
+        config = config.build()
+    preflight(config, aspects=("package", "weights", "endpoint"))
     return config
