@@ -20,7 +20,7 @@ def _label(method: str) -> str:
     return LABELS.get(method, method)
 
 
-def _fmt(value: float, scale: float = 1.0, digits: int = 3) -> str:
+def _fmt(value: float | None, scale: float = 1.0, digits: int = 3) -> str:
     return "n/a" if value is None or not np.isfinite(value) else f"{value * scale:.{digits}f}"
 
 
@@ -158,11 +158,11 @@ def mask_overlay(rgb: np.ndarray, masks: np.ndarray, indices: list[int]) -> np.n
     from scenecomplete.pipeline.export import PALETTE
 
     out = np.asarray(rgb).astype(np.float32) * 0.45
-    for mask, index in zip(masks, indices):
+    for mask, index in zip(masks, indices, strict=True):
         colour = PALETTE[index % len(PALETTE)].astype(np.float32)
         out[mask] = out[mask] * 0.4 + colour * 0.75
     out = np.clip(out, 0, 255).astype(np.uint8)
-    for mask, index in zip(masks, indices):
+    for mask in masks:
         contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(out, contours, -1, (255, 255, 255), 1)
     return out
@@ -296,7 +296,7 @@ def write_real_report(out_dir: Path, summary: dict[str, Any], records: list[dict
             continue
         agreement = r.get("mask_agreement") or {}
         mask = {"instance": lambda a: f"IoU {_fmt(a['mean_iou'], 1, 2)}, +{a['unmatched_predicted']}",
-                "foreground": lambda a: f"fg {_fmt(a['iou'], 1, 2)}"}.get(agreement.get("kind"), lambda a: "")(agreement)
+                "foreground": lambda a: f"fg {_fmt(a['iou'], 1, 2)}"}.get(agreement.get("kind", ""), lambda a: "")(agreement)
         note = r["segmentation_message"] if not r["table_found"] else ""
         lines.append(
             f"| [{r['scene_id']}](contact/{r['scene_id']}.png) | {'yes' if r['table_found'] else 'no'} | {r['pieces']} / {r['counted']} | "

@@ -30,7 +30,7 @@ from scenecomplete.benchmark.baselines import (
 from scenecomplete.datasets import open_dataset
 from scenecomplete.datasets.io import join_url
 from scenecomplete.datasets.meshes import object_mesh_in_camera
-from scenecomplete.errors import ConfigError
+from scenecomplete.errors import ConfigError, InputError
 from scenecomplete.evaluation import MetricsConfig, scene_metrics
 from scenecomplete.evaluation.matching import match_by_masks
 from scenecomplete.evaluation.volume import object_iou
@@ -240,7 +240,7 @@ def run_benchmark(
     summary.update(
         dataset=dataset_url,
         scenes=len(per_scene),
-        failed={r.scene_id: failure_reason(r.failure) for r in done.failed},
+        failed={r.scene_id: failure_reason(r.failure) for r in done.failed if r.failure is not None},
         profile=profile if pipeline else None,
         seeds=seeds if pipeline else None,
         workers=workers if pipeline else None,
@@ -313,11 +313,17 @@ def score_scene(
         raise ValueError(f"{sample.frame.scene_id}: the benchmark needs ground truth")
     sidecar = _sidecar(dataset_url, sample) or {}
     gt_meshes = [object_mesh_in_camera(o) for o in gt.objects]
-    gt_masks = np.stack([o.visible_mask for o in gt.objects])
+    visible_masks = [o.visible_mask for o in gt.objects]
+    if any(mask is None for mask in visible_masks):
+        raise ValueError(f"{sample.frame.scene_id}: the benchmark needs ground-truth visible masks")
+    gt_masks = np.stack([mask for mask in visible_masks if mask is not None])
+    table: np.ndarray | None  # None: no table found
     if "table_plane_camera" in sidecar:
         table = np.asarray(sidecar["table_plane_camera"], dtype=np.float64)
     else:
         table = gt.table_plane if gt.table_plane is not None else estimate_table_plane(sample.frame, gt_masks)
+    if table is None:  # the metrics cannot be computed without it (as_plane would reject it less clearly)
+        raise InputError(sample.frame.scene_id, "no table plane: the ground truth has none and too few table pixels")
     objects = [
         {
             "name": o.name,
@@ -332,6 +338,7 @@ def score_scene(
     for method in methods:
         started = time.perf_counter()
         if method == "pipeline":
+            assert pipeline is not None  # run_benchmark names the method only with a pipeline to run
             produced = pipeline(sample)
             seconds["pipeline"] = time.perf_counter() - started
             reconstructions.update(produced)
