@@ -47,6 +47,7 @@ from scenecomplete.geometry.plane import plane_basis, signed_distance
 from scenecomplete.model import CameraIntrinsics, SceneFailure, SceneSample
 from scenecomplete.pipeline.dataset import failure_reason, in_process, run_scenes, store_recorder
 from scenecomplete.pipeline.executor import failing_as
+from scenecomplete.storage.s3 import url_to_fs
 
 SURFACE_TOL = 0.005
 """Metres: an observed point within this distance of a reconstructed surface is covered."""
@@ -145,9 +146,7 @@ def read_frame_truth(folder_url: str, scene_id: str, shape: tuple[int, int]) -> 
 
 
 def _exists(url: str) -> bool:
-    import fsspec
-
-    fs, path = fsspec.core.url_to_fs(url)
+    fs, path = url_to_fs(url)
     return fs.exists(path)
 
 

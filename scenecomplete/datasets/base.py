@@ -7,11 +7,10 @@ from collections.abc import Iterator
 from importlib.metadata import entry_points
 from typing import Any, ClassVar
 
-import fsspec
-
 from scenecomplete.datasets.limits import DEFAULT_LIMITS, FrameLimits
 from scenecomplete.errors import InputError
 from scenecomplete.model import SceneSample
+from scenecomplete.storage.s3 import url_to_fs
 
 
 class DatasetReader(ABC):
@@ -29,7 +28,7 @@ class DatasetReader(ABC):
 
     def __init__(self, url: str) -> None:
         self.url = str(url).rstrip("/")
-        self.fs, self.root = fsspec.core.url_to_fs(self.url)
+        self.fs, self.root = url_to_fs(self.url)
         if not self.fs.exists(self.root):
             raise InputError(self.url, "dataset path does not exist")
 
@@ -86,7 +85,7 @@ def open_dataset(
 
 
 def _open_reader(url: str, layout: str | None, **options: Any) -> DatasetReader:
-    fs, root = fsspec.core.url_to_fs(str(url))
+    fs, root = url_to_fs(str(url))
     if not fs.exists(root):
         raise InputError(url, "path does not exist")
     readers = available_readers()

@@ -38,7 +38,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-import fsspec
 import numpy as np
 
 from scenecomplete.datasets.base import DatasetReader
@@ -57,6 +56,7 @@ from scenecomplete.datasets.io import (
 from scenecomplete.datasets.upstream import assign_scene_ids
 from scenecomplete.errors import InputError
 from scenecomplete.model import CameraIntrinsics, GroundTruth, GroundTruthObject, Pose, SceneSample
+from scenecomplete.storage.s3 import url_to_fs
 from scenecomplete.validation import check_scene_id
 
 if TYPE_CHECKING:
@@ -156,7 +156,7 @@ class BopReader(DatasetReader):
     def detect(cls, url: str) -> bool:
         """True when some folder of ``url`` holds scene folders with ``scene_camera.json``."""
         try:
-            fs, root = fsspec.core.url_to_fs(str(url))
+            fs, root = url_to_fs(str(url))
             return any(is_dir and _looks_like_split(fs, f"{root}/{name}") for name, is_dir in list_children(fs, root))
         except (OSError, ValueError):  # an unreachable or odd URL is simply not this layout
             return False
@@ -447,7 +447,7 @@ def _encode_bop_json(document: dict[str, Any]) -> bytes:
 
 def _read_json_object(url: str) -> dict[str, Any]:
     """An existing JSON object to merge into, or an empty one where the file is not there yet."""
-    fs, path = fsspec.core.url_to_fs(url)
+    fs, path = url_to_fs(url)
     if not fs.exists(path):
         return {}
     document = read_json(url)
@@ -670,7 +670,7 @@ def write_bop_frame(
 
 def _remove_stale_masks(scene_url: str, im_id: int, object_count: int) -> None:
     """Rewriting a frame with fewer objects must not leave masks of objects that are gone."""
-    fs, scene_path = fsspec.core.url_to_fs(scene_url)
+    fs, scene_path = url_to_fs(scene_url)
     stale = re.compile(rf"^{im_id:06d}_(\d{{6}})\.png$")
     for folder in (AMODAL_MASK_FOLDER, VISIBLE_MASK_FOLDER):
         for name, is_dir in list_children(fs, f"{scene_path}/{folder}"):

@@ -22,7 +22,6 @@ import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-import fsspec
 import numpy as np
 
 from scenecomplete.datasets.base import DatasetReader
@@ -39,6 +38,7 @@ from scenecomplete.datasets.io import (
 )
 from scenecomplete.errors import ConfigError, InputError
 from scenecomplete.model import GroundTruth, GroundTruthObject, Pose, SceneSample
+from scenecomplete.storage.s3 import url_to_fs
 from scenecomplete.validation import check_scene_id
 
 CAMERAS = ("realsense", "kinect")
@@ -185,7 +185,7 @@ class GraspNetReader(DatasetReader):
     def detect(cls, url: str) -> bool:
         """True when ``url/scenes`` holds a ``scene_XXXX`` folder with a camera folder."""
         try:
-            fs, root = fsspec.core.url_to_fs(str(url))
+            fs, root = url_to_fs(str(url))
             for name, is_dir in list_children(fs, f"{root}/scenes"):
                 if is_dir and _SCENE_FOLDER.match(name):
                     return any(fs.isdir(f"{root}/scenes/{name}/{camera}") for camera in CAMERAS)

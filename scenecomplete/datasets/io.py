@@ -15,11 +15,11 @@ import struct
 import warnings
 from typing import TYPE_CHECKING, Any
 
-import fsspec
 import numpy as np
 
 from scenecomplete.datasets.limits import DEFAULT_LIMITS, FrameLimits, check_camera, check_depth_units, check_pixels
 from scenecomplete.errors import InputError, LimitExceeded
+from scenecomplete.storage.s3 import url_to_fs
 
 if TYPE_CHECKING:
     from scenecomplete.model import CameraIntrinsics, Pose, RGBDFrame
@@ -56,7 +56,7 @@ def read_file_bytes(url: str, max_bytes: int = DEFAULT_LIMITS.max_file_bytes) ->
     """
     from fsspec.implementations.local import LocalFileSystem
 
-    fs, path = fsspec.core.url_to_fs(url)
+    fs, path = url_to_fs(url)
     if isinstance(fs, LocalFileSystem):
         return _read_local(url, path, max_bytes)
     try:
@@ -257,7 +257,7 @@ def write_bytes_atomic(url: str, data: bytes) -> None:
 
     from fsspec.implementations.local import LocalFileSystem
 
-    fs, path = fsspec.core.url_to_fs(url)
+    fs, path = url_to_fs(url)
     if isinstance(fs, LocalFileSystem):
         directory, name = os.path.split(path)
         os.makedirs(directory or ".", exist_ok=True)

@@ -11,10 +11,9 @@ from __future__ import annotations
 import functools
 from typing import TYPE_CHECKING
 
-import fsspec
-
 from scenecomplete.model import GroundTruthObject
 from scenecomplete.storage.codecs import load_mesh_file
+from scenecomplete.storage.s3 import url_to_fs
 
 if TYPE_CHECKING:
     import trimesh
@@ -43,7 +42,7 @@ def _load_cached(source: str, unit_scale: float, version: str) -> "trimesh.Trime
 def _file_version(source: str) -> str:
     """Size and modification time, so a file rewritten at the same path is read again."""
     try:
-        fs, path = fsspec.core.url_to_fs(source)
+        fs, path = url_to_fs(source)
         info = fs.info(path)
     except (OSError, ValueError):
         return ""  # the loader reports a missing file with its own message

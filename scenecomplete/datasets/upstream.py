@@ -18,8 +18,6 @@ import threading
 import unicodedata
 from collections import Counter
 
-import fsspec
-
 from scenecomplete.datasets.base import DatasetReader
 from scenecomplete.datasets.io import (
     build_frame,
@@ -31,6 +29,7 @@ from scenecomplete.datasets.io import (
 )
 from scenecomplete.errors import InputError
 from scenecomplete.model import SceneSample
+from scenecomplete.storage.s3 import url_to_fs
 from scenecomplete.validation import check_scene_id
 
 RGB_FILE = "rgb.png"
@@ -132,7 +131,7 @@ class UpstreamReader(DatasetReader):
         A frame file that is a folder still counts: reading it then says so, naming it.
         """
         try:
-            fs, root = fsspec.core.url_to_fs(str(url))
+            fs, root = url_to_fs(str(url))
             required = set(FRAME_FILES)
             children = list_children(fs, root)
             if required <= {name for name, _ in children}:
@@ -148,7 +147,7 @@ class UpstreamReader(DatasetReader):
     def near_miss(cls, url: str) -> InputError | None:
         """A folder holding some of the frame files but not all: the first missing one."""
         try:
-            fs, root = fsspec.core.url_to_fs(str(url))
+            fs, root = url_to_fs(str(url))
             present = {name for name, _ in list_children(fs, root)}
         except (OSError, ValueError):
             return None

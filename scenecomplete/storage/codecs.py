@@ -115,11 +115,13 @@ def load_mesh_file(source: str) -> "trimesh.Trimesh":
     """Read a mesh from a local path or any fsspec URL."""
     import fsspec
 
+    from scenecomplete.storage.s3 import storage_options
+
     suffix = source.rsplit(".", 1)[-1].lower() if "." in source else ""
     if suffix not in ("ply", "stl", "obj", "glb", "off"):
         raise InputError(source, f"unsupported mesh format {suffix!r} (use PLY, STL, OBJ, OFF or GLB)")
     try:
-        with fsspec.open(source, "rb") as handle:
+        with fsspec.open(source, "rb", **storage_options(source)) as handle:
             data = handle.read()
     except FileNotFoundError as error:
         raise InputError(source, "mesh file does not exist") from error

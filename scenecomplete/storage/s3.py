@@ -1,4 +1,7 @@
-"""S3 storage options from the environment, for ``s3://`` artifact stores.
+"""S3 storage options, for ``s3://`` datasets and artifact stores alike.
+
+:func:`storage_options` is the one place a URL's fsspec options are decided (a storage block's,
+the run's, or the environment's); :func:`url_to_fs` is what readers and stores open URLs with.
 
 Any S3-compatible server works through an endpoint URL (MinIO, Ceph, ``rclone serve s3``, ...).
 Credentials come from the environment and never appear in a log line: the options object's
@@ -8,9 +11,13 @@ Credentials come from the environment and never appear in a log line: the option
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from contextvars import ContextVar
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
+
+import fsspec
 
 from scenecomplete.errors import ConfigError
 
@@ -130,3 +137,51 @@ def s3_options_from_env(environ: Mapping[str, str] | None = None) -> S3Options:
         options["client_kwargs"] = {"region_name": region[1]}
 
     return options
+
+
+# --------------------------------------------------------------------------- one resolver
+_RUN_OPTIONS: ContextVar[S3Options | None] = ContextVar("scenecomplete_s3_options", default=None)
+
+
+def is_s3_url(url: str) -> bool:
+    """True for ``s3://`` and ``s3a://`` URLs."""
+    return fsspec.core.split_protocol(str(url))[0] in ("s3", "s3a")
+
+
+def storage_options(
+    url: str, s3: Mapping[str, Any] | None = None, environ: Mapping[str, str] | None = None
+) -> S3Options:
+    """The fsspec options for ``url``, the same for a dataset being read and a store being written.
+
+    For an ``s3://`` URL, the first of: ``s3`` (a storage block's options, say), the options of
+    the run in progress (:func:`s3_options_scope`), the environment (:func:`s3_options_from_env`).
+    Any other URL gets none: local paths and ``memory://`` take no options.
+    """
+    if not is_s3_url(url):
+        return S3Options()
+    chosen = s3 if s3 is not None else _RUN_OPTIONS.get()
+    options = S3Options(chosen) if chosen is not None else s3_options_from_env(environ)
+    options.setdefault("use_listings_cache", False)
+    return options
+
+
+def url_to_fs(url: str) -> tuple[Any, str]:
+    """``fsspec.core.url_to_fs`` with :func:`storage_options`: every reader of the library opens URLs here."""
+    return fsspec.core.url_to_fs(str(url), **storage_options(str(url)))
+
+
+@contextmanager
+def s3_options_scope(options: Mapping[str, Any] | None) -> Iterator[None]:
+    """Inside the block (and the threads a task runner starts from it), ``s3://`` URLs use ``options``.
+
+    A flow run enters it with its storage block's options, so a dataset on the same server as the
+    results is read with the same endpoint and key pair; ``None`` leaves the current scope as it is.
+    """
+    if options is None:
+        yield
+        return
+    token = _RUN_OPTIONS.set(S3Options(options))
+    try:
+        yield
+    finally:
+        _RUN_OPTIONS.reset(token)

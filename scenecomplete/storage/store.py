@@ -45,7 +45,8 @@ from scenecomplete.errors import ArtifactCorrupted, ArtifactNotFound, StorageErr
 from scenecomplete.model import ArtifactRef, SceneManifest
 from scenecomplete.storage import codecs
 from scenecomplete.storage.keys import check_relative_key, sha256_bytes
-from scenecomplete.storage.s3 import S3Options
+from scenecomplete.storage.s3 import S3Options, is_s3_url
+from scenecomplete.storage.s3 import storage_options as url_options
 from scenecomplete.validation import check_scene_id
 
 try:
@@ -103,10 +104,12 @@ class ArtifactStore:
     def __init__(self, url: str, storage_options: dict[str, Any] | None = None) -> None:
         self.url = url.rstrip("/")
         # A dict whose repr masks secrets, keys and tokens, here and in every process it is pickled to.
-        self._storage_options = S3Options(storage_options or {})
-        if fsspec.core.split_protocol(self.url)[0] in ("s3", "s3a"):
-            # A cached listing would hide objects that other workers wrote after it was taken.
-            self._storage_options.setdefault("use_listings_cache", False)
+        # Without options, an s3:// store is resolved as a dataset URL is (the run's, else the environment's);
+        # either way a cached listing would hide objects that other workers wrote after it was taken.
+        if is_s3_url(self.url):
+            self._storage_options = url_options(self.url, storage_options)
+        else:
+            self._storage_options = S3Options(storage_options or {})
         self.fs, root = fsspec.core.url_to_fs(self.url, **self._storage_options)
         self.root = root.rstrip("/")
         self._local = isinstance(self.fs, LocalFileSystem)
@@ -115,6 +118,11 @@ class ArtifactStore:
 
     def __repr__(self) -> str:
         return f"ArtifactStore({self.url!r})"
+
+    @property
+    def s3_options(self) -> S3Options | None:
+        """The S3 options this store was opened with (None for a store not on S3)."""
+        return self._storage_options if is_s3_url(self.url) else None
 
     def __reduce__(self):  # A store travels between processes as its URL, never as a socket.
         return (ArtifactStore, (self.url, self._storage_options))
