@@ -1,48 +1,69 @@
-"""Reconstruct every scene of a dataset, in parallel, resumably.
+"""Reconstruct every scene of a dataset, in parallel, resumably, in shards if asked.
 
 Scenes are the unit of parallelism: each is one task (its stages cached in the artifact store),
 submitted through the flow's task runner — threads on one machine, Dask for a cluster (see
 ``flows.runners``) — with at most ``max_in_flight`` live at a time, so ten thousand scenes never
-mean ten thousand futures. A scene already committed with the same backends is skipped. The
-scenes go through the library's dataset loop (``scenecomplete.pipeline.dataset``), the same
+mean ten thousand futures. Which scenes are already up to date is decided by tasks too, over
+batches of ``CHECK_BATCH`` scenes, so a large dataset's manifests are read where the scenes run,
+not one by one in the flow's process. A scene already committed with the same backends is
+skipped. ``shard="i/N"`` takes part i of N (by a hash of the scene id), so N runs, on as many
+workers, split one dataset with no scene done twice.
+
+The scenes go through the library's dataset loop (``scenecomplete.pipeline.dataset``), the same
 one ``scenecomplete run`` uses: a failing scene, whatever it raised, gets a failed manifest
 with its stage, object, seed and reason, and the rest go on. The flow fails, after finishing
 everything else, if any scene did.
 
-Every run leaves a table artifact (scene, status, objects, time, the stages it computed, a link
-to the preview), a per-stage account of what was computed against what the scenes needed, and
-the same summary as JSON under ``runs/`` in the store.
+While it runs, a progress artifact and a live page (counts, failures, thumbnails) follow the
+scenes as they finish (``flows.report``); at the end come the dataset table (compute time, wall
+time and queue time apart, tries, the stages computed), the failures table, a per-stage account,
+and the same summary as JSON under ``runs/`` in the store.
 """
 
 from __future__ import annotations
 
-import logging
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
-from concurrent.futures import ThreadPoolExecutor
-from datetime import UTC, datetime
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from prefect import flow, get_run_logger
-from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.futures import PrefectFuture, as_completed
 from prefect.states import Completed, Failed, State
 from prefect.task_runners import ThreadPoolTaskRunner
 from pydantic import BaseModel, Field
 
 from flows.params import PipelineChoice, resolve_config
-from flows.storage import open_store
+from flows.report import LiveReport, publish, stage_markdown
+from flows.runs import dataset_run_name, resumed_run
+from flows.storage import run_storage
 from scenecomplete.datasets import open_dataset
-from scenecomplete.errors import ArtifactCorrupted
-from scenecomplete.model import SceneFailure, SceneManifest, SceneStatus
+from scenecomplete.model import SceneFailure, SceneManifest
 from scenecomplete.pipeline import steps
 from scenecomplete.pipeline.config import PipelineConfig
-from scenecomplete.pipeline.dataset import failure_line, failure_reason, run_scenes, store_recorder
-from scenecomplete.pipeline.export import stage_provenance
+from scenecomplete.pipeline.dataset import SceneResult, Shard, failure_line, failure_reason, run_scenes, store_recorder
 from scenecomplete.pipeline.table import calls_per_scene
 from scenecomplete.storage import ArtifactStore
 from tasks.retry import retry_options
-from tasks.scenes import reconstruct_scene_task
+from tasks.scenes import (
+    WORK_ATTRIBUTE,
+    SceneCheck,
+    SceneWork,
+    StepWork,
+    changed_stages,
+    check_scenes_task,
+    is_up_to_date,
+    read_manifests,
+    reconstruct_scene_task,
+)
+
+__all__ = [
+    "DatasetSummary", "SceneOutcome", "StageCount", "bounded", "changed_stages", "is_up_to_date", "publish",
+    "reconstruct_dataset", "run_dataset", "stage_markdown", "summary_state",
+]  # fmt: skip
+
+CHECK_BATCH = 250
+"""Scenes whose manifests one check task reads."""
 
 
 class StageCount(BaseModel):
@@ -64,13 +85,20 @@ class SceneOutcome(BaseModel):
     scene_id: str
     status: str = Field(description="complete, empty, failed or skipped")
     objects: int = 0
-    seconds: float = Field(default=0.0, description="Wall time from submission to result.")
+    compute_seconds: float = Field(default=0.0, description="Step compute this run, failed tries included.")
+    failed_attempt_seconds: float = Field(default=0.0, description="The part of it computed in tries that failed.")
+    run_seconds: float = Field(default=0.0, description="Wall time inside the scene task, retries and backoff included.")
+    wall_seconds: float = Field(default=0.0, description="Wall time from submission to result (queue wait included).")
+    attempts: int = Field(default=0, description="Tries of the scene task (0: not run, up to date).")
     message: str = ""
-    stages: dict[str, StageCount] = Field(default_factory=dict, description="Per stage, this run.")
+    stages: dict[str, StageCount] = Field(
+        default_factory=dict, description="Per stage, this run (empty for a scene skipped as up to date)."
+    )
     changed: list[str] = Field(
         default_factory=list, description="Stages whose backend, version or params differ from the committed result."
     )
     preview: str = Field(default="", description="URL of the preview image.")
+    preview_key: str = Field(default="", description="Store key of the preview image.")
     failure: SceneFailure | None = Field(default=None, description="A failed scene's stage, object, seed and error.")
     record: str = Field(default="", description="URL of a failed scene's manifest ('' when a good result was kept).")
 
@@ -83,7 +111,11 @@ class DatasetSummary(BaseModel):
     empty: int
     skipped: int
     failed: int
-    seconds: float
+    seconds: float = Field(description="Wall time of the run.")
+    compute_seconds: float = Field(default=0.0, description="Step compute, summed over scenes, failed tries included.")
+    failed_attempt_seconds: float = Field(default=0.0, description="The part of it computed in tries that failed.")
+    shard: str = Field(default="0/1", description="The part of the dataset this run took.")
+    resumes: str = Field(default="", description="The earlier run, of the same dataset and output, this one resumes.")
     stages: dict[str, StageCount] = Field(default_factory=dict, description="Per stage, summed over scenes.")
     outcomes: list[SceneOutcome]
 
@@ -103,11 +135,7 @@ class DatasetSummary(BaseModel):
 # ---------------------------------------------------------------------------- the flow
 
 
-@flow(
-    name="reconstruct-dataset",
-    flow_run_name="dataset-{dataset_url}",
-    task_runner=ThreadPoolTaskRunner(max_workers=4),
-)
+@flow(name="reconstruct-dataset", flow_run_name=dataset_run_name, task_runner=ThreadPoolTaskRunner(max_workers=4))
 def reconstruct_dataset(
     dataset_url: str,
     out_url: str,
@@ -117,6 +145,7 @@ def reconstruct_dataset(
     max_in_flight: int = 8,
     force: bool = False,
     storage_block: str | None = None,
+    shard: str | None = None,
 ) -> State:
     """Reconstruct the dataset at ``dataset_url`` (any reader's layout) into ``out_url``.
 
@@ -125,23 +154,24 @@ def reconstruct_dataset(
         config: the pipeline, resolved, or by profile and overrides (default: classical).
         max_in_flight: scenes submitted but not finished, at most (bounds memory and futures).
         force: recompute scenes that are already committed and up to date.
-        storage_block: name of an ``S3Storage`` block holding the store's credentials
-            (default: the environment's AWS variables, for ``s3://`` stores).
+        storage_block: name of an ``S3Storage`` block holding the S3 server and credentials, for
+            the results and an ``s3://`` dataset alike (default: the environment's AWS variables).
+        shard: ``"i/N"``: only part i of N of the scenes (default: all of them).
     """
-    store = open_store(out_url, storage_block)
-    summary = run_dataset(
-        dataset_url, store, resolve_config(config), layout=layout, scene_ids=scene_ids,
-        max_in_flight=max_in_flight, force=force,
-    )
-    publish(summary, store, "dataset")
+    with run_storage(out_url, storage_block) as store:
+        summary = run_dataset(
+            dataset_url, store, resolve_config(config), layout=layout, scene_ids=scene_ids,
+            max_in_flight=max_in_flight, force=force, shard=shard,
+        )
+        publish(summary, store, "dataset")
     return summary_state(summary)
 
 
-def summary_state(summary: DatasetSummary) -> State:
+def summary_state(summary: DatasetSummary, message: str | None = None) -> State:
     """Completed with the summary as data, or Failed (still with it) when any scene failed."""
     if summary.failed:
-        return Failed(message=summary.message(), data=summary)
-    return Completed(message=summary.message(), data=summary)
+        return Failed(message=message or summary.message(), data=summary)
+    return Completed(message=message or summary.message(), data=summary)
 
 
 # ---------------------------------------------------------------------------- the work
@@ -156,58 +186,45 @@ def run_dataset(
     scene_ids: list[str] | None = None,
     max_in_flight: int = 8,
     force: bool = False,
+    shard: str | None = None,
+    kind: str = "dataset",
 ) -> DatasetSummary:
     """Reconstruct what is not up to date; called inside a flow (its task runner runs the scenes)."""
     logger = get_run_logger()
+    part = Shard.parse(shard)
     reader = open_dataset(dataset_url, layout)
     layout = reader.name
-    wanted = list(scene_ids) if scene_ids is not None else reader.scene_ids()
+    wanted = part.select(list(scene_ids) if scene_ids is not None else reader.scene_ids())
     started = time.perf_counter()
+    resumes = resumed_run()
+    if resumes:
+        logger.info("resuming %s", resumes)
+    live = LiveReport(kind, f"{dataset_url} → {store.url}" + (f" (shard {part})" if part.count > 1 else ""), len(wanted), store)
     outcomes: dict[str, SceneOutcome] = {}
-    pending = []
+    totals = {stage: StageCount() for stage in steps.stage_names()}
+    pending: list[str] = []
     changed: dict[str, list[str]] = {}
-    committed = _read_manifests(store, [] if force else wanted, logger)
-    for scene_id in wanted:
-        manifest = committed.get(scene_id)
-        if is_up_to_date(manifest, config):
-            outcomes[scene_id] = _outcome(store, manifest, "skipped", computed=False)
-            continue
-        pending.append(scene_id)
-        if manifest is not None and manifest.status is not SceneStatus.FAILED:
-            changed[scene_id] = changed_stages(manifest, config)
-    logger.info("%d scene(s): %d up to date, %d to reconstruct", len(wanted), len(outcomes), len(pending))
+    for check in [] if force else check_up_to_date(store, wanted, config, max_in_flight):
+        if check.up_to_date:
+            outcomes[check.scene_id] = _skipped(store, check, totals)
+            live.add(outcomes[check.scene_id])
+        elif check.status and check.status != "failed":
+            changed[check.scene_id] = check.changed
+    pending = [s for s in wanted if s not in outcomes]
+    logger.info("%d scene(s)%s: %d up to date, %d to reconstruct", len(wanted),
+                f" (shard {part})" if part.count > 1 else "", len(outcomes), len(pending))
 
-    scene_task = reconstruct_scene_task.with_options(**retry_options())
-
-    def submit(s: str) -> Any:
-        return scene_task.submit(dataset_url, layout, s, config, store)
-
-    seconds: dict[str, float] = {}
-
-    def finished() -> Iterator[tuple[str, Callable[[], SceneManifest]]]:
-        for scene_id, future, took in bounded(pending, max_in_flight, submit):
-            seconds[scene_id] = took
-            yield scene_id, future.result
-
-    # The library's loop and failure rule, as `scenecomplete run` uses them; the scenes finish here
-    # in whatever order the task runner completes them.
-    for result in run_scenes(finished(), store_recorder(store, config), scene_ids=pending).results:
-        scene_id = result.scene_id
-        if result.failure is not None:
-            logger.error("%s", failure_line(scene_id, result.failure))
-            outcomes[scene_id] = SceneOutcome(
-                scene_id=scene_id, status="failed", seconds=seconds[scene_id], message=failure_reason(result.failure),
-                failure=result.failure, record=result.record,
-            )
-        else:
-            outcomes[scene_id] = _outcome(store, result.manifest, result.status, computed=True, seconds=seconds[scene_id])
-        outcomes[scene_id] = outcomes[scene_id].model_copy(update={"changed": changed.get(scene_id, [])})
-
-    ordered = [outcomes[s] for s in wanted]
-    stages = {stage: StageCount() for stage in steps.stage_names()}
-    for outcome in ordered:
+    def finish(result: SceneResult, work: SceneWork | None, failed_work: dict | None, wall: float) -> None:
+        outcome = _finished_outcome(store, result, work, failed_work, wall)
+        outcome.changed = changed.get(result.scene_id, [])
         for stage, count in outcome.stages.items():
-            stages[stage] = stages[stage] + count
+            totals[stage] = totals.get(stage, StageCount()) + count
+        outcomes[result.scene_id] = outcome
+        live.add(outcome)
+
+    run_pending(dataset_url, layout, pending, config, store, max_in_flight, finish)
+    live.flush()
+    ordered = [outcomes[s] for s in wanted]
     return DatasetSummary(
         dataset_url=dataset_url,
         out_url=store.url,
@@ -217,166 +234,153 @@ def run_dataset(
         skipped=sum(o.status == "skipped" for o in ordered),
         failed=sum(o.status == "failed" for o in ordered),
         seconds=time.perf_counter() - started,
-        stages=stages,
+        compute_seconds=sum(o.compute_seconds for o in ordered),
+        failed_attempt_seconds=sum(o.failed_attempt_seconds for o in ordered),
+        shard=str(part),
+        resumes=resumes,
+        stages=totals,
         outcomes=ordered,
     )
 
 
-def is_up_to_date(manifest: SceneManifest | None, config: PipelineConfig) -> bool:
-    """A committed, successful manifest produced by exactly these backends, versions and params."""
-    if manifest is None or manifest.status is SceneStatus.FAILED:
-        return False
-    wanted = stage_provenance(config)
-    return all(manifest.stages.get(stage) == provenance for stage, provenance in wanted.items())
+def check_up_to_date(
+    store: ArtifactStore, scene_ids: list[str], config: PipelineConfig, max_in_flight: int
+) -> Iterator[SceneCheck]:
+    """Every scene's check, from batches of ``CHECK_BATCH`` read by tasks (a few at a time)."""
+    batches = [scene_ids[i : i + CHECK_BATCH] for i in range(0, len(scene_ids), CHECK_BATCH)]
+    check = check_scenes_task.with_options(**retry_options())
+
+    def submit(index: int) -> PrefectFuture:
+        batch = batches[index]
+        return check.submit(store, batch, config, first=batch[0], more=len(batch) - 1)
+
+    for _, future, _ in bounded(range(len(batches)), max(2, max_in_flight // 2), submit):
+        yield from future.result()
 
 
-def changed_stages(manifest: SceneManifest, config: PipelineConfig) -> list[str]:
-    """Stages whose backend, version or parameters differ between a committed manifest and ``config``."""
-    wanted = stage_provenance(config)
-    return [stage for stage in steps.stage_names() if manifest.stages.get(stage) != wanted[stage]]
+def run_pending(
+    dataset_url: str,
+    layout: str,
+    pending: list[str],
+    config: PipelineConfig,
+    store: ArtifactStore,
+    max_in_flight: int,
+    finish: Callable[[SceneResult, SceneWork | None, dict | None, float], None],
+) -> None:
+    """Run the scene tasks; ``finish`` gets each scene's result as it ends (nothing is kept here)."""
+    logger = get_run_logger()
+    scene_task = reconstruct_scene_task.with_options(**retry_options())
+    works: dict[str, SceneWork] = {}
+    failed_work: dict[str, dict] = {}
+    walls: dict[str, float] = {}
+
+    def submit(scene_id: str) -> PrefectFuture:
+        return scene_task.submit(dataset_url, layout, scene_id, config, store)
+
+    def attempt(scene_id: str, future: PrefectFuture) -> SceneManifest:
+        try:
+            work: SceneWork = future.result()
+        except Exception as error:
+            failed_work[scene_id] = getattr(error, WORK_ATTRIBUTE, None) or {}
+            raise
+        works[scene_id] = work
+        return work.manifest
+
+    def finished() -> Iterator[tuple[str, Callable[[], SceneManifest]]]:
+        for scene_id, future, took in bounded(pending, max_in_flight, submit):
+            walls[scene_id] = took
+            yield scene_id, lambda scene_id=scene_id, future=future: attempt(scene_id, future)
+
+    def on_result(result: SceneResult) -> None:
+        if result.failure is not None:
+            logger.error("%s", failure_line(result.scene_id, result.failure))
+        scene_id = result.scene_id
+        finish(result, works.pop(scene_id, None), failed_work.pop(scene_id, None), walls.pop(scene_id, 0.0))
+
+    # The library's loop and failure rule, as `scenecomplete run` uses them; the scenes finish here
+    # in whatever order the task runner completes them, and none is held once reported.
+    run_scenes(finished(), store_recorder(store, config), scene_ids=pending, on_result=on_result, keep_values=False)
 
 
-def stage_counts(manifest: SceneManifest, computed: bool = True) -> dict[str, StageCount]:
-    """Per stage: the step calls this scene's graph made, and those it computed (from the timings).
-
-    ``computed=False`` (a scene skipped as up to date) counts the calls with none computed.
-    """
+def stage_counts(manifest: SceneManifest, extra: dict[str, StepWork] | None = None) -> dict[str, StageCount]:
+    """Per stage: the step calls this scene's graph made, and those it computed (from the timings),
+    plus ``extra`` (work of tries that failed before the one that committed)."""
     totals = calls_per_scene(steps.STEPS, sum(len(placed.hypotheses) for placed in manifest.objects))
-    timings = {t.stage: t for t in manifest.timings} if computed else {}
-    return {
-        stage: StageCount(
-            computed=timings[stage].calls if stage in timings else 0,
+    timings = {t.stage: t for t in manifest.timings}
+    extra = extra or {}
+    counts = {}
+    for stage in steps.stage_names():
+        if not (totals[stage] or stage in timings or stage in extra):
+            continue
+        counts[stage] = StageCount(
+            computed=(timings[stage].calls if stage in timings else 0) + (extra[stage].calls if stage in extra else 0),
             total=totals[stage],
-            seconds=timings[stage].seconds if stage in timings else 0.0,
+            seconds=(timings[stage].seconds if stage in timings else 0.0) + (extra[stage].seconds if stage in extra else 0.0),
         )
-        for stage in steps.stage_names()
-        if totals[stage] or stage in timings
-    }
+    return counts
 
 
-def bounded(
-    scene_ids: Iterable[str], limit: int, submit: Callable[[str], PrefectFuture]
-) -> Iterator[tuple[str, PrefectFuture, float]]:
-    """Yield ``(scene_id, future, seconds)`` as scenes finish, never more than ``limit`` in flight."""
-    queue = list(scene_ids)
+def bounded(items: Iterable[Any], limit: int, submit: Callable[[Any], PrefectFuture]) -> Iterator[tuple[Any, PrefectFuture, float]]:
+    """Yield ``(item, future, seconds)`` as items finish, never more than ``limit`` in flight."""
+    queue = deque(items)
     live: dict = {}
     while queue or live:
         while queue and len(live) < max(1, limit):
-            scene_id = queue.pop(0)
-            live[submit(scene_id)] = (scene_id, time.perf_counter())
+            item = queue.popleft()
+            live[submit(item)] = (item, time.perf_counter())
         future = next(as_completed(list(live)))
-        scene_id, submitted = live.pop(future)
-        yield scene_id, future, time.perf_counter() - submitted
+        item, submitted = live.pop(future)
+        yield item, future, time.perf_counter() - submitted
 
 
-def _read_manifests(
-    store: ArtifactStore, scene_ids: list[str], logger: logging.Logger | logging.LoggerAdapter
-) -> dict[str, SceneManifest | None]:
-    """Committed manifests, read a few at a time (an object store answers each in tens of ms).
-
-    An unreadable manifest counts as none, with a warning: that scene is reconstructed again
-    (its commit replaces the manifest) and the rest of the dataset goes on.
-    """
-    if not scene_ids:
-        return {}
-
-    def read(scene_id: str) -> SceneManifest | ArtifactCorrupted | None:
-        try:
-            return store.read_manifest(scene_id)
-        except ArtifactCorrupted as error:
-            return error
-
-    with ThreadPoolExecutor(max_workers=8) as pool:
-        found = dict(zip(scene_ids, pool.map(read, scene_ids)))
-    for scene_id, value in found.items():
-        if isinstance(value, ArtifactCorrupted):
-            logger.warning("scene %s: %s; treating it as not reconstructed", scene_id, value)
-            found[scene_id] = None
-    return found  # type: ignore[return-value]
+def _read_manifests(store: ArtifactStore, scene_ids: list[str], logger: Any) -> dict[str, SceneManifest | None]:
+    """Committed manifests, read in this process (an evaluation's scoring-only pass)."""
+    return read_manifests(store, scene_ids, logger)
 
 
-def _outcome(
-    store: ArtifactStore, manifest: SceneManifest, status: str, *, computed: bool, seconds: float = 0.0
+def _skipped(store: ArtifactStore, check: SceneCheck, totals: dict[str, StageCount]) -> SceneOutcome:
+    needed = calls_per_scene(steps.STEPS, check.hypotheses)
+    for stage, calls in needed.items():
+        if calls:
+            totals[stage] = totals.get(stage, StageCount()) + StageCount(total=calls)
+    return SceneOutcome(
+        scene_id=check.scene_id, status="skipped", objects=check.objects, message=check.message,
+        preview=store.uri(check.preview) if check.preview else "", preview_key=check.preview,
+    )
+
+
+def _finished_outcome(
+    store: ArtifactStore, result: SceneResult, work: SceneWork | None, failed_work: dict | None, wall: float
 ) -> SceneOutcome:
+    if result.failure is not None:
+        spent = {s: StepWork(**w) for s, w in (failed_work or {}).get("work", {}).items()}
+        return SceneOutcome(
+            scene_id=result.scene_id, status="failed", wall_seconds=wall, run_seconds=result.seconds,
+            attempts=(failed_work or {}).get("attempts", 1), message=failure_reason(result.failure),
+            failure=result.failure, record=result.record,
+            compute_seconds=sum(w.seconds for w in spent.values()),
+            failed_attempt_seconds=sum(w.seconds for w in spent.values()),
+            stages={s: StageCount(computed=w.calls, seconds=w.seconds) for s, w in spent.items()},
+        )
+    manifest = work.manifest if work is not None else result.manifest
+    extra = work.failed_attempts if work is not None else {}
+    stages = stage_counts(manifest, extra)
     preview = manifest.files.get("preview")
     return SceneOutcome(
-        scene_id=manifest.scene_id,
-        status=status,
-        objects=len(manifest.objects),
-        seconds=seconds,
-        message=manifest.message,
-        stages=stage_counts(manifest, computed),
-        preview=store.uri(preview.key) if preview is not None else "",
+        scene_id=manifest.scene_id, status=result.status, objects=len(manifest.objects),
+        wall_seconds=wall, run_seconds=work.run_seconds if work is not None else result.seconds,
+        attempts=work.attempts if work is not None else 1,
+        compute_seconds=sum(c.seconds for c in stages.values()),
+        failed_attempt_seconds=sum(w.seconds for w in extra.values()),
+        message=manifest.message, stages=stages,
+        preview=store.uri(preview.key) if preview is not None else "", preview_key=preview.key if preview is not None else "",
     )
 
 
-# ---------------------------------------------------------------------------- reporting
-
-
-def publish(
-    summary: DatasetSummary,
-    store: ArtifactStore,
-    kind: str,
-    metrics: Mapping[str, Mapping[str, Any]] | None = None,
-    document: Mapping[str, Any] | None = None,
-) -> str:
-    """The dataset table and stage account as Prefect artifacts, and the summary as JSON in the store.
-
-    Args:
-        kind: names the artifacts (``<kind>-summary``, ``<kind>-stages``) and the JSON file.
-        metrics: per scene id, extra columns (an evaluation's scores).
-        document: extra entries of the JSON file.
-
-    Returns:
-        The URL of the JSON summary.
-    """
-    metrics = metrics or {}
-    create_table_artifact(
-        key=f"{kind}-summary",
-        table=[_row(outcome, metrics.get(outcome.scene_id, {})) for outcome in summary.outcomes],
-        description=f"{summary.dataset_url} → {summary.out_url}: {summary.message()}",
+def committed_outcome(store: ArtifactStore, manifest: SceneManifest, status: str) -> SceneOutcome:
+    """A committed scene as it stands, computing nothing (an evaluation's scoring-only pass)."""
+    preview = manifest.files.get("preview")
+    return SceneOutcome(
+        scene_id=manifest.scene_id, status=status, objects=len(manifest.objects), message=manifest.message,
+        preview=store.uri(preview.key) if preview is not None else "", preview_key=preview.key if preview is not None else "",
     )
-    create_markdown_artifact(key=f"{kind}-stages", markdown=stage_markdown(summary), description="Work per stage")
-    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
-    key = f"runs/{kind}-{stamp}.json"
-    store.put_json(key, {**summary.model_dump(mode="json"), **dict(document or {})})
-    return store.uri(key)
-
-
-def stage_markdown(summary: DatasetSummary) -> str:
-    lines = [
-        f"# {summary.message()}",
-        "",
-        (
-            f"{summary.seconds:.1f} s wall; {100 * summary.computed_fraction:.1f}% of the step calls the scenes "
-            "need were computed in this run (the rest were read from the artifact store or skipped)."
-        ),
-        "",
-        "| stage | computed | needed | compute seconds |",
-        "|---|---|---|---|",
-    ]
-    lines += [f"| {s} | {c.computed} | {c.total} | {c.seconds:.2f} |" for s, c in summary.stages.items() if c.total or c.computed]
-    failed = [o for o in summary.outcomes if o.status == "failed"]
-    if failed:
-        lines += ["", "## Failed scenes", "", "| scene | reason |", "|---|---|"]
-        lines += [f"| {o.scene_id} | {o.message.replace('|', '/')} |" for o in failed]
-    previews = [o for o in summary.outcomes if o.preview]
-    if previews:
-        lines += ["", "## Previews", ""] + [f"- {o.scene_id}: [{o.preview}]({o.preview})" for o in previews[:200]]
-    return "\n".join(lines)
-
-
-def _row(outcome: SceneOutcome, extra: Mapping[str, Any]) -> dict[str, Any]:
-    computed = ", ".join(f"{s} {c.computed}" for s, c in outcome.stages.items() if c.computed)
-    row: dict[str, Any] = {
-        "scene": outcome.scene_id,
-        "status": outcome.status,
-        "objects": outcome.objects,
-        "seconds": round(outcome.seconds, 2),
-        **{f"{s}_s": round(outcome.stages.get(s, StageCount()).seconds, 2) for s in steps.stage_names()},
-        "computed": computed or "-",
-        **extra,
-        "preview": outcome.preview,
-        "message": outcome.message,
-    }
-    return row

@@ -21,14 +21,15 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from flows.dataset import (
     DatasetSummary,
     SceneOutcome,
-    _outcome,
     _read_manifests,
     bounded,
-    publish,
+    committed_outcome,
     run_dataset,
 )
 from flows.params import PipelineChoice, resolve_config
-from flows.storage import open_store
+from flows.report import publish
+from flows.runs import evaluate_run_name
+from flows.storage import run_storage
 from scenecomplete.benchmark.baselines import LABELS
 from scenecomplete.benchmark.run import aggregate
 from scenecomplete.datasets import open_dataset
@@ -43,7 +44,7 @@ from tasks.retry import retry_options
 SCORED = ("complete", "empty", "skipped", "committed")
 
 
-@flow(name="evaluate-dataset", flow_run_name="evaluate-{dataset_url}", task_runner=ThreadPoolTaskRunner(max_workers=4))
+@flow(name="evaluate-dataset", flow_run_name=evaluate_run_name, task_runner=ThreadPoolTaskRunner(max_workers=4))
 def evaluate_dataset(
     dataset_url: str,
     out_url: str,
@@ -66,13 +67,21 @@ def evaluate_dataset(
         Completed with ``{"summary": DatasetSummary, "methods": means per method, "scenes": records}``;
         Failed (with the same data) when a scene could not be reconstructed or scored.
     """
+    with run_storage(out_url, storage_block) as store:
+        return _evaluate(
+            dataset_url, store, layout, scene_ids, resolve_config(config), reconstruct, list(baselines),
+            metrics or MetricsConfig(), max_in_flight,
+        )
+
+
+def _evaluate(
+    dataset_url: str, store: ArtifactStore, layout: str | None, scene_ids: list[str] | None, config: PipelineConfig,
+    reconstruct: bool, baselines: list[str], metrics: MetricsConfig, max_in_flight: int,
+) -> State:
     logger = get_run_logger()
-    store = open_store(out_url, storage_block)
-    config = resolve_config(config)
-    metrics = metrics or MetricsConfig()
     if reconstruct:
         summary = run_dataset(
-            dataset_url, store, config, layout=layout, scene_ids=scene_ids, max_in_flight=max_in_flight
+            dataset_url, store, config, layout=layout, scene_ids=scene_ids, max_in_flight=max_in_flight, kind="evaluation"
         )
     else:
         summary = committed_summary(dataset_url, store, layout, scene_ids)
@@ -129,7 +138,7 @@ def committed_summary(
     outcomes = [
         SceneOutcome(scene_id=s, status="missing", message="not reconstructed")
         if manifests.get(s) is None
-        else _outcome(store, manifests[s], "committed" if manifests[s].status.value != "failed" else "failed", computed=False)
+        else committed_outcome(store, manifests[s], "committed" if manifests[s].status.value != "failed" else "failed")
         for s in wanted
     ]
     return DatasetSummary(

@@ -16,18 +16,20 @@ from __future__ import annotations
 
 from collections import Counter
 
-from prefect import flow, get_run_logger
+from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 from prefect.states import State
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from flows.dataset import DatasetSummary, publish, run_dataset, summary_state
+from flows.dataset import DatasetSummary, run_dataset, summary_state
 from flows.params import PipelineChoice, resolve_config
-from flows.storage import open_store
+from flows.report import publish
+from flows.runs import reprocess_run_name
+from flows.storage import run_storage
 from scenecomplete.pipeline.config import PipelineConfig
 
 
-@flow(name="reprocess-dataset", flow_run_name="reprocess-{dataset_url}", task_runner=ThreadPoolTaskRunner(max_workers=4))
+@flow(name="reprocess-dataset", flow_run_name=reprocess_run_name, task_runner=ThreadPoolTaskRunner(max_workers=4))
 def reprocess(
     dataset_url: str,
     out_url: str,
@@ -36,21 +38,23 @@ def reprocess(
     scene_ids: list[str] | None = None,
     max_in_flight: int = 8,
     storage_block: str | None = None,
+    shard: str | None = None,
 ) -> State:
     """Recompute, across the dataset at ``dataset_url``, what depends on what changed in ``config``.
 
     Returns the dataset flow's state: Completed (or Failed if a scene failed) with the
     :class:`~flows.dataset.DatasetSummary` as data, whose ``stages`` say what was recomputed.
     """
-    store = open_store(out_url, storage_block)
-    summary = run_dataset(
-        dataset_url, store, resolve_config(config), layout=layout, scene_ids=scene_ids, max_in_flight=max_in_flight
-    )
-    report = reprocess_markdown(summary)
-    get_run_logger().info("%s", report.splitlines()[0])
-    create_markdown_artifact(key="reprocess-report", markdown=report, description="What changed and what it cost")
-    publish(summary, store, "reprocess")
-    return summary_state(summary)
+    with run_storage(out_url, storage_block) as store:
+        summary = run_dataset(
+            dataset_url, store, resolve_config(config), layout=layout, scene_ids=scene_ids,
+            max_in_flight=max_in_flight, shard=shard, kind="reprocess",
+        )
+        report = reprocess_markdown(summary)
+        create_markdown_artifact(key="reprocess-report", markdown=report, description="What changed and what it cost")
+        publish(summary, store, "reprocess")
+    # The report's first line is the state's message, which Prefect logs once as the run ends.
+    return summary_state(summary, report.splitlines()[0])
 
 
 def reprocess_markdown(summary: DatasetSummary) -> str:
@@ -58,11 +62,13 @@ def reprocess_markdown(summary: DatasetSummary) -> str:
     new = sum(1 for o in summary.outcomes if o.status != "skipped" and not o.changed)
     computed = sum(c.computed for c in summary.stages.values())
     needed = sum(c.total for c in summary.stages.values())
+    ran = [stage for stage, count in summary.stages.items() if count.computed]
     lines = [
         (
-            f"Reprocessed {summary.total - summary.skipped} of {summary.total} scenes: "
+            f"Reprocessed {summary.total - summary.skipped} of {summary.total} scenes "
+            f"({summary.completed} complete, {summary.empty} empty, {summary.failed} failed): "
             f"{computed} of {needed} step calls computed ({100 * summary.computed_fraction:.1f}%), "
-            f"{needed - computed} reused."
+            f"{needed - computed} reused; stages that ran: {', '.join(ran) if ran else 'none'}."
         ),
         "",
         "| stage | scenes where it changed | computed | needed | compute seconds |",

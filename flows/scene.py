@@ -13,7 +13,8 @@ from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
 from flows.params import PipelineChoice, resolve_config
-from flows.storage import open_store
+from flows.report import thumbnail
+from flows.storage import run_storage
 from scenecomplete.model import SceneManifest
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.graph import reconstruct_scene
@@ -42,12 +43,13 @@ def reconstruct_scene_flow(
     """
     started_at = time.time()  # the frame's budget (config.frame_budget_s) counts ingest too
     config = resolve_config(config)
-    store = open_store(out_url, storage_block)
-    frame_ref = ingest_task.with_options(**retry_options())(dataset_url, layout, scene_id, store, config.ingest)
-    manifest = reconstruct_scene(frame_ref, config, store, PrefectExecutor(), started_at=started_at)
-    create_markdown_artifact(
-        key=_artifact_key(f"scene-{scene_id}"), markdown=scene_summary_markdown(manifest, store), description=f"Scene {scene_id}"
-    )
+    with run_storage(out_url, storage_block) as store:
+        frame_ref = ingest_task.with_options(**retry_options())(dataset_url, layout, scene_id, store, config.ingest)
+        manifest = reconstruct_scene(frame_ref, config, store, PrefectExecutor(), started_at=started_at)
+        create_markdown_artifact(
+            key=_artifact_key(f"scene-{scene_id}"), markdown=scene_summary_markdown(manifest, store),
+            description=f"Scene {scene_id}",
+        )
     return manifest
 
 
@@ -68,7 +70,9 @@ def scene_summary_markdown(manifest: SceneManifest, store: ArtifactStore) -> str
             f"{'' if score is None else f'{score:.3f}'} | ({t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f}) |"
         )
     if "preview" in manifest.files:
-        lines += ["", f"Preview: {store.uri(manifest.files['preview'].key)}"]
+        key = manifest.files["preview"].key
+        small = thumbnail(store, key)  # embedded: a browser cannot open the store's s3:// URL
+        lines += ["", f"![preview of {manifest.scene_id}]({small})" if small else "", f"Preview: {store.uri(key)}"]
     if manifest.timings:
         lines += ["", "| stage | seconds | computed calls |", "|---|---|---|"]
         lines += [f"| {t.stage} | {t.seconds:.2f} | {t.calls} |" for t in manifest.timings]

@@ -1,19 +1,23 @@
-"""Where results go: an artifact store by URL, with S3 credentials from a block or the environment.
+"""Where results go and datasets come from: S3 credentials from a block or the environment.
 
 Secrets are never flow parameters — Prefect stores every flow run's parameters and shows them
 in the UI. A flow takes the store's URL and, for object storage, the *name* of an
 :class:`S3Storage` block; without one, ``s3://`` stores read the standard AWS variables
-(``s3_options_from_env``). Either way the credentials are resolved inside the run.
+(``s3_options_from_env``). Either way the credentials are resolved inside the run, by the one
+resolver the library reads every URL with (``scenecomplete.storage.s3.storage_options``): an
+``s3://`` dataset is read from the same server, with the same block, as the results are written.
 """
 
 from __future__ import annotations
 
-import fsspec
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 from prefect.blocks.core import Block
 from pydantic import Field, SecretStr
 
 from scenecomplete.storage import ArtifactStore
-from scenecomplete.storage.s3 import S3Options, s3_options_from_env
+from scenecomplete.storage.s3 import S3Options, s3_options_from_env, s3_options_scope, storage_options
 
 
 class S3Storage(Block):
@@ -47,10 +51,20 @@ class S3Storage(Block):
         return s3_options_from_env(env)  # the same validation as the environment path
 
 
+def block_options(storage_block: str | None) -> S3Options | None:
+    """The S3 options of the named block (None without a name: the environment's are used)."""
+    return S3Storage.load(storage_block).storage_options() if storage_block else None
+
+
 def open_store(url: str, storage_block: str | None = None) -> ArtifactStore:
     """The artifact store at ``url``; ``s3://`` stores get credentials from the named block or the environment."""
-    if storage_block:
-        return ArtifactStore(url, S3Storage.load(storage_block).storage_options())
-    if fsspec.core.split_protocol(url)[0] in ("s3", "s3a"):
-        return ArtifactStore(url, s3_options_from_env())
-    return ArtifactStore(url)
+    return ArtifactStore(url, storage_options(url, block_options(storage_block)))
+
+
+@contextmanager
+def run_storage(out_url: str, storage_block: str | None = None) -> Iterator[ArtifactStore]:
+    """The run's store, with every ``s3://`` URL read inside the block (the dataset's too) on the
+    same server and credentials: the block's, else the environment's."""
+    s3 = block_options(storage_block)
+    with s3_options_scope(s3):
+        yield ArtifactStore(out_url, storage_options(out_url, s3))

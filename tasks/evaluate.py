@@ -18,6 +18,7 @@ from scenecomplete.datasets import open_dataset
 from scenecomplete.evaluation import MetricsConfig
 from scenecomplete.model import SceneManifest, SceneSample, SceneStatus
 from scenecomplete.storage import ArtifactStore
+from scenecomplete.storage.s3 import s3_options_scope
 from tasks.retry import retry_options
 
 
@@ -48,7 +49,8 @@ def score_scene_task(
 
     Retried on storage errors only; a scene whose ground truth is unusable fails at once.
     """
-    sample = open_dataset(dataset_url, layout).read(scene_id)
+    with s3_options_scope(store.s3_options):  # an s3:// dataset is read with the store's S3 settings
+        sample = open_dataset(dataset_url, layout).read(scene_id)
     if sample.ground_truth is None or not sample.ground_truth.objects:
         return None
     manifest = store.read_manifest(scene_id)

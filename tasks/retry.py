@@ -12,6 +12,7 @@ not at import, so the production schedule is what every task carries unless a ru
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -43,12 +44,34 @@ def is_transient(error: BaseException) -> bool:
 
 
 def retry_if_transient(task: Any, task_run: Any, state: Any) -> bool:
-    """Prefect ``retry_condition_fn``: retry only transient failures."""
+    """Prefect ``retry_condition_fn``: retry only transient failures.
+
+    Prefect consults it only while retries are left, and logs the retry itself at INFO; a retry
+    means something outside went wrong (an outage, a GPU out of memory), so it is also logged
+    here at WARNING, where a warnings filter still shows it.
+    """
     try:
         state.result()
     except BaseException as error:  # noqa: BLE001 - classify whatever the task raised
-        return is_transient(error)
+        if not is_transient(error):
+            return False
+        _retry_logger().warning(
+            "%s: transient failure on try %s of %s (%s: %s); retrying",
+            getattr(task_run, "name", "task"), getattr(task_run, "run_count", "?"), RETRIES + 1,
+            type(error).__name__, " ".join(str(error).split())[:300],
+        )
+        return True
     return False
+
+
+def _retry_logger() -> logging.Logger | logging.LoggerAdapter:
+    """The task run's logger (its lines reach the UI), or this module's outside a run."""
+    try:
+        from prefect import get_run_logger
+
+        return get_run_logger()
+    except Exception:  # noqa: BLE001 - MissingContextError, or no Prefect context at all
+        return logging.getLogger(__name__)
 
 
 def retry_delays(environ: Mapping[str, str] | None = None) -> list[float]:

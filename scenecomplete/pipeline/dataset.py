@@ -20,16 +20,18 @@ order) is the caller's: the loop consumes ``(scene_id, attempt)`` pairs, where c
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import re
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
 
-from scenecomplete.errors import BudgetExceeded, SceneCompleteError
+from scenecomplete.errors import BudgetExceeded, ConfigError, SceneCompleteError
 from scenecomplete.model import SceneFailure, SceneManifest, SceneStatus
 from scenecomplete.pipeline.executor import step_of
 
@@ -109,6 +111,46 @@ class DatasetInterrupted(KeyboardInterrupt):
         return text + "; a rerun resumes from the stored steps"
 
 
+@dataclass(frozen=True)
+class Shard:
+    """Part ``index`` of ``count`` of a dataset (``"i/N"``, 0 <= i < N): several runs or workers
+    split one dataset, each scene in exactly one part.
+
+    A scene's part is decided by a hash of its id, not its place in the list, so a scene added
+    to the dataset later does not move the others between parts (a nightly run on a growing
+    dataset keeps each shard's scenes where they were).
+    """
+
+    index: int = 0
+    count: int = 1
+
+    @classmethod
+    def parse(cls, text: str | None) -> Shard:
+        """``"i/N"`` as a shard (None or "" is the whole dataset, ``0/1``)."""
+        if not text or not str(text).strip():
+            return cls()
+        match = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
+        if match is None:
+            raise ConfigError(f"shard must be 'i/N' (e.g. 0/4), got {text!r}")
+        index, count = int(match.group(1)), int(match.group(2))
+        if count < 1 or index >= count:
+            raise ConfigError(f"shard {text!r}: need 0 <= i < N")
+        return cls(index, count)
+
+    def __contains__(self, scene_id: object) -> bool:
+        if self.count == 1:
+            return True
+        digest = hashlib.sha256(str(scene_id).encode()).digest()
+        return int.from_bytes(digest[:8], "big") % self.count == self.index
+
+    def select(self, scene_ids: Iterable[str]) -> list[str]:
+        """The scenes of this part, in their order."""
+        return [s for s in scene_ids if s in self]
+
+    def __str__(self) -> str:
+        return f"{self.index}/{self.count}"
+
+
 class RecordingFailed(SceneCompleteError):
     """A scene failed and its failure could not be written: the output is not usable."""
 
@@ -119,6 +161,7 @@ def run_scenes(
     *,
     scene_ids: Sequence[str] = (),
     on_result: Callable[[SceneResult], None] | None = None,
+    keep_values: bool = True,
 ) -> DatasetRun:
     """Try every scene; record each failure with ``record`` and go on.
 
@@ -127,6 +170,8 @@ def run_scenes(
         record: writes a failed scene's record (see :func:`store_recorder`).
         scene_ids: every scene the run was asked for, to say which never started if interrupted.
         on_result: called with each scene's result as it ends (progress, console lines).
+        keep_values: False keeps each result without its value once ``on_result`` has seen it,
+            so memory stays flat over a large dataset (the run's results hold no manifests).
 
     Raises:
         DatasetInterrupted: on Ctrl-C.
@@ -145,7 +190,7 @@ def run_scenes(
                                      failure=failure, record=_record(record, running, failure, error))
             else:
                 result = _result(running, value, time.perf_counter() - started, record)
-            run.results.append(result)
+            run.results.append(result if keep_values else replace(result, value=None))
             running = None
             if on_result is not None:
                 on_result(result)
