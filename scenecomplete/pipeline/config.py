@@ -51,7 +51,10 @@ from scenecomplete.stages.registry import BackendConfig, backend_config_class, l
 
 PROFILES: dict[str, dict[str, Any]] = {
     # CPU, no downloaded weights: runs anywhere, the default.
-    "classical": {stage: {"backend": "classical"} for stage in stage_names()},
+    "classical": {
+        **{stage: {"backend": "classical"} for stage in stage_names() if stage != "simulate"},
+        "simulate": {"backend": "mujoco"},
+    },
     # The paper's models (GPU, local weights); missing packages or weights are a clear error.
     "foundation": {
         "enumerate": {"backend": "vlm"},
@@ -61,6 +64,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "scale": {"backend": "dinov2"},
         "register": {"backend": "foundationpose"},
         "select": {"backend": "classical"},
+        "simulate": {"backend": "mujoco"},
     },
 }
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 
 from scenecomplete.model import ArtifactRef, CameraIntrinsics, ObjectMask, ObjectPrompt, Pose
+from scenecomplete.simulation.report import SettleReport
 
 
 class StepResult(BaseModel):
@@ -81,3 +82,17 @@ class SelectResult(StepResult):
     samples: tuple[SampledScene, ...] = Field(
         default=(), description="Complete scenes drawn from the scene score, the selected one first."
     )
+
+
+class SceneExport(BaseModel):
+    """One object set exported for simulators: its files by path in the export and its settle check."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    sample: int | None = Field(description="None: the selected (top-1) scene; k: selection's sample k.")
+    files: dict[str, ArtifactRef] = Field(description="'scene.xml', 'scene.json', 'settle.json', 'urdf/…', 'meshes/…'.")
+    report: SettleReport
+
+
+class SimulateResult(StepResult):
+    exports: tuple[SceneExport, ...] = Field(description="The top-1 scene first, then each drawn sample after the first.")

@@ -39,8 +39,10 @@ from scenecomplete.pipeline.results import (
     RegisterResult,
     SampledScene,
     ScaleResult,
+    SceneExport,
     SegmentResult,
     SelectResult,
+    SimulateResult,
     StepResult,
 )
 from scenecomplete.pipeline.table import DigestKey, FrameKey, IndexKey, Step
@@ -492,6 +494,46 @@ def select_scene(
     return run_cached(store, config, (frame_ref, segmentation, registered), SelectResult, compute, budget)
 
 
+def simulate_scene(
+    store: ArtifactStore,
+    config: BackendConfig,
+    frame_ref: FrameRef,
+    segmentation: SegmentResult,
+    registered: Sequence[RegisterResult],
+    selection: SelectResult,
+    *,
+    budget: FrameBudget | None = None,
+) -> SimulateResult:
+    """Export for simulators: the selected scene (and each further sample selection drew) as MJCF,
+    URDFs and meshes on the table plane, each with its settle check (``scenecomplete.simulation``)."""
+    from scenecomplete.simulation import SimObject
+
+    by_key = {(r.object_index, r.seed): r for r in registered}
+    prompts = {mask.object_index: mask.prompt.text for mask in segmentation.masks}
+    top = {index: order[0] for index, order in selection.ranking.items() if order}
+    choices: list[tuple[int | None, dict[int, int]]] = [(None, top)]
+    choices += [(k, dict(sample.choice)) for k, sample in enumerate(selection.samples) if k > 0]
+    plane = None if segmentation.table_plane is None else np.asarray(segmentation.table_plane, dtype=np.float64)
+
+    def compute(digest: str, key: Callable[[str], str]) -> SimulateResult:
+        exports = []
+        for sample, choice in choices:
+            objects = [
+                SimObject(index, prompts[index], store.get_mesh(by_key[(index, seed)].mesh), by_key[(index, seed)].pose.as_matrix())
+                for index, seed in sorted(choice.items())
+            ]
+            made = backend(config).export(objects, plane)
+            folder = "top" if sample is None else f"sample_{sample:03d}"
+            files = {name: store.put_bytes(key(f"{folder}/{name}"), data, _MEDIA.get(name.rsplit(".", 1)[-1])) for name, data in made.files.items()}
+            exports.append(SceneExport(sample=sample, files=files, report=made.report))
+        return SimulateResult(digest=digest, exports=tuple(exports))
+
+    return run_cached(store, config, (frame_ref, segmentation, registered, selection), SimulateResult, compute, budget)
+
+
+_MEDIA = {"xml": "application/xml", "urdf": "application/xml", "obj": "model/obj", "json": "application/json"}
+
+
 # ---------------------------------------------------------------------------- the step table
 
 STEPS: tuple[Step, ...] = (
@@ -511,6 +553,10 @@ STEPS: tuple[Step, ...] = (
          key=(DigestKey("scaled"),), seed="scaled", per="hypothesis"),
     Step("select", select_scene, SelectResult, "selection", ("frame_ref", "segmentation", "registered"),
          key=(FrameKey("frame_ref"), DigestKey("segmentation"), DigestKey("registered"))),
+    # The selection's digest already follows the frame, the segmentation (plane, prompts) and
+    # every hypothesis it chose among, so it is the whole identity of what is exported.
+    Step("simulate", simulate_scene, SimulateResult, "simulation", ("frame_ref", "segmentation", "registered", "selection"),
+         key=(DigestKey("selection"),)),
 )  # fmt: skip
 """The pipeline, in order: the scene graph, cache keys, tasks and counts all read it."""
 

@@ -37,7 +37,7 @@ def test_scene_flow_runs_every_stage_as_a_task(box_dataset, tmp_path):
 
     # A new register version recomputes register and select only.
     changed = reconstruct_scene_flow(str(box_dataset), "scene0", out, config=_config(register=REGISTER_V2))
-    assert {s: n for s, n in _calls(changed).items() if n} == {"register": 4, "select": 1}
+    assert {s: n for s, n in _calls(changed).items() if n} == {"register": 4, "select": 1, "simulate": 1}
 
 
 def test_dataset_flow_reconstructs_skips_and_records_failures(box_dataset, tmp_path):

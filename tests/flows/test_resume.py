@@ -102,14 +102,14 @@ def test_reprocess_recomputes_only_the_changed_stage_and_what_follows(box_datase
     first = reconstruct_dataset(str(box_dataset), out, config=config(), return_state=True).result()
     assert first.completed == 3 and first.computed_fraction == 1.0
     needed = {stage: count.total for stage, count in first.stages.items()}
-    assert needed == {"enumerate": 3, "segment": 3, "inpaint": 12, "generate": 12, "scale": 12, "register": 12, "select": 3}
+    assert needed == {"enumerate": 3, "segment": 3, "inpaint": 12, "generate": 12, "scale": 12, "register": 12, "select": 3, "simulate": 3}
 
     # A new register version: register and select recompute, for every scene; nothing upstream.
     changed = reprocess(str(box_dataset), out, config=config(register=REGISTER_V2()), return_state=True).result()
     assert changed.completed == 3 and changed.skipped == 0
-    assert {stage: count.computed for stage, count in changed.stages.items() if count.computed} == {"register": 12, "select": 3}
+    assert {stage: count.computed for stage, count in changed.stages.items() if count.computed} == {"register": 12, "select": 3, "simulate": 3}
     assert all(outcome.changed == ["register"] for outcome in changed.outcomes)
-    assert changed.computed_fraction == pytest.approx(15 / 57)
+    assert changed.computed_fraction == pytest.approx(18 / 60)
 
     # Run again with the same config: every scene is up to date, nothing computes.
     again = reprocess(str(box_dataset), out, config=config(register=REGISTER_V2()), return_state=True).result()

@@ -6,13 +6,14 @@ thresholding depth finds the objects and a box around each partial cloud is a fa
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 import trimesh
 from scipy import ndimage
 
 from scenecomplete.model import CameraIntrinsics, ObjectPrompt, Pose, RGBDFrame
+from scenecomplete.simulation import MujocoExportConfig
 from scenecomplete.stages.contracts import AmodalView, GeneratedShape, Registration, Segment, Segmentation
 from scenecomplete.stages.registry import BackendConfig
 from scenecomplete.stages.shared import inpainting_input, select_non_overlapping
@@ -98,6 +99,14 @@ def _config(stage_name: str, backend_type: type, version_value: str = "1") -> ty
     return Config
 
 
+class SimpleSimulateConfig(MujocoExportConfig):
+    """The real export and settle check, made cheap: one convex hull per object, 0.2 s simulated."""
+
+    name: ClassVar[str] = "simple"
+    decomposition: Literal["coacd", "vhacd", "convex_hull"] = "convex_hull"
+    settle_s: float = 0.2
+
+
 SIMPLE = {
     "enumerate": _config("enumerate", ThresholdEnumerate),
     "segment": _config("segment", ThresholdSegment),
@@ -106,6 +115,7 @@ SIMPLE = {
     "scale": _config("scale", UnitScale),
     "register": _config("register", IdentityRegister),
     "select": _config("select", SmallestSelect),
+    "simulate": SimpleSimulateConfig,
 }
 REGISTER_V2 = _config("register", IdentityRegister, "2")
 

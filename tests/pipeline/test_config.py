@@ -13,7 +13,11 @@ from scenecomplete.stages import backend_names
 def test_classical_profile_is_complete_and_round_trips():
     config = load_pipeline_config("classical", seeds=3)
     assert config.profile == "classical" and config.seeds == 3
-    assert all(config.stage(stage).name == "classical" for stage in stage_names())
+    # Every stage's classical backend, and the simulator export (CPU, no weights either).
+    assert {stage: config.stage(stage).name for stage in stage_names()} == {
+        **{stage: "classical" for stage in stage_names() if stage != "simulate"},
+        "simulate": "mujoco",
+    }
     assert PipelineConfig.model_validate_json(config.model_dump_json()) == config
 
 

@@ -51,7 +51,7 @@ def test_scene_is_reconstructed_and_committed(store):
 
 def test_rerun_computes_nothing(store):
     first = reconstruct_frame(box_frame(), _config(), store)
-    assert _calls(first) == {"enumerate": 1, "segment": 1, "inpaint": 4, "generate": 4, "scale": 4, "register": 4, "select": 1}
+    assert _calls(first) == {"enumerate": 1, "segment": 1, "inpaint": 4, "generate": 4, "scale": 4, "register": 4, "select": 1, "simulate": 1}
     second = reconstruct_frame(box_frame(), _config(), store)
     assert set(_calls(second).values()) == {0}
     assert [o.pose for o in second.objects] == [o.pose for o in first.objects]
@@ -60,7 +60,7 @@ def test_rerun_computes_nothing(store):
 def test_changed_register_version_recomputes_only_downstream(store):
     reconstruct_frame(box_frame(), _config(), store)
     changed = reconstruct_frame(box_frame(), _config(register=REGISTER_V2), store)
-    assert _calls(changed) == {"enumerate": 0, "segment": 0, "inpaint": 0, "generate": 0, "scale": 0, "register": 4, "select": 1}
+    assert _calls(changed) == {"enumerate": 0, "segment": 0, "inpaint": 0, "generate": 0, "scale": 0, "register": 4, "select": 1, "simulate": 1}
     assert changed.stages["register"].version == "2"
 
 

@@ -46,10 +46,10 @@ def test_the_stage_list_is_the_tables():
 
 def test_calls_per_scene_follow_the_fan_out():
     assert calls_per_scene(steps.STEPS, 6) == {
-        "enumerate": 1, "segment": 1, "inpaint": 6, "generate": 6, "scale": 6, "register": 6, "select": 1,
+        "enumerate": 1, "segment": 1, "inpaint": 6, "generate": 6, "scale": 6, "register": 6, "select": 1, "simulate": 1,
     }  # fmt: skip
     assert calls_per_scene(steps.STEPS, 0) == {
-        "enumerate": 1, "segment": 1, "inpaint": 0, "generate": 0, "scale": 0, "register": 0, "select": 0,
+        "enumerate": 1, "segment": 1, "inpaint": 0, "generate": 0, "scale": 0, "register": 0, "select": 0, "simulate": 0,
     }  # fmt: skip
 
 

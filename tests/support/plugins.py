@@ -21,6 +21,8 @@ SimpleGenerate = SIMPLE["generate"]
 SimpleScale = SIMPLE["scale"]
 SimpleRegister = SIMPLE["register"]
 SimpleSelect = SIMPLE["select"]
+SimpleSimulate = SIMPLE["simulate"]
+
 
 def _divide_by_zero() -> float:
     return 1 / 0
