@@ -5,3 +5,12 @@ It never imports Prefect; orchestration lives in the top-level ``tasks`` and ``f
 """
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # Lazy, so that importing the package stays cheap: the reader pulls in storage and trimesh.
+    if name == "load_scene":
+        from scenecomplete.pipeline.completed import load_scene
+
+        return load_scene
+    raise AttributeError(f"module 'scenecomplete' has no attribute {name!r}")

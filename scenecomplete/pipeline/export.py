@@ -25,6 +25,7 @@ from scenecomplete.model import (
 )
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.results import RegisterResult, SegmentResult, SelectResult
+from scenecomplete.pipeline.samples import uncertainty_colours, write_samples
 from scenecomplete.storage import ArtifactStore
 
 # Distinct colours for the preview and scene.glb, one per object (tab10).
@@ -113,7 +114,6 @@ def _write_scene(
     def key(name: str) -> str:
         return store.version_key(scene, version, name)
     by_key = {(r.object_index, r.seed): r for r in registered}
-    generate = config.stage("generate")
     objects: list[PlacedObject] = []
     files = {}
     chosen_meshes = []
@@ -122,25 +122,7 @@ def _write_scene(
         order = list(selection.ranking.get(index, ())) if selection is not None else []
         if not order:
             continue
-        hypotheses = tuple(
-            MeshHypothesis(
-                object_index=index,
-                mesh=by_key[(index, seed)].mesh,
-                provenance=Provenance(
-                    stage="generate",
-                    backend=generate.name,
-                    version=generate.key_version(),
-                    params=generate.key_params(),
-                    seed=seed,
-                    inputs=(by_key[(index, seed)].digest,),
-                ),
-                pose=by_key[(index, seed)].pose,
-                score=selection.scores.get(f"{index}/{seed}"),
-                score_terms=selection.terms.get(f"{index}/{seed}", {}),
-                watertight=by_key[(index, seed)].watertight,
-            )
-            for seed in order
-        )
+        hypotheses = _hypotheses(config, index, order, by_key, selection)
         best = by_key[(index, order[0])]
         mesh = store.get_mesh(best.mesh)
         files[f"mesh/{index}"] = store.put_mesh(key(f"objects/obj_{index:03d}.ply"), mesh)
@@ -175,6 +157,8 @@ def _write_scene(
     )
     files["scene_glb"] = store.put_bytes(key("scene.glb"), scene_glb(chosen_meshes), "model/gltf-binary")
     files["preview"] = store.put_image(key("preview.png"), preview_image(store, frame_ref, chosen_meshes))
+    if selection is not None and len(selection.samples) > 1 and objects:
+        files.update(_write_samples(store, key, frame_ref, selection, by_key, objects, chosen_meshes))
     return SceneManifest(
         scene_id=scene,
         version=version,
@@ -186,6 +170,47 @@ def _write_scene(
         files=files,
         timings=tuple(timings),
         message=message,
+    )
+
+
+def _write_samples(store, key, frame_ref, selection, by_key, objects, chosen_meshes) -> dict:
+    """The drawn scenes, each object's uncertainty and the preview coloured by it (``pipeline.samples``)."""
+    prompts = {placed.object_index: placed.prompt.text for placed in objects}
+    files, uncertainties = write_samples(store, key, frame_ref.scene_id, selection, by_key, prompts, scene_glb)
+    value = {u.object_index: u.value for u in uncertainties}
+    colours = uncertainty_colours([value.get(index, 0.0) for index, *_ in chosen_meshes])
+    image = preview_image(store, frame_ref, chosen_meshes, colours=colours)
+    files["uncertainty_preview"] = store.put_image(key("uncertainty.png"), image)
+    return files
+
+
+def _hypotheses(
+    config: PipelineConfig,
+    index: int,
+    order: Sequence[int],
+    by_key: dict[tuple[int, int], RegisterResult],
+    selection: SelectResult,
+) -> tuple[MeshHypothesis, ...]:
+    """An object's hypotheses as the manifest records them, best first."""
+    generate = config.stage("generate")
+    return tuple(
+        MeshHypothesis(
+            object_index=index,
+            mesh=by_key[(index, seed)].mesh,
+            provenance=Provenance(
+                stage="generate",
+                backend=generate.name,
+                version=generate.key_version(),
+                params=generate.key_params(),
+                seed=seed,
+                inputs=(by_key[(index, seed)].digest,),
+            ),
+            pose=by_key[(index, seed)].pose,
+            score=selection.scores.get(f"{index}/{seed}"),
+            score_terms=selection.terms.get(f"{index}/{seed}", {}),
+            watertight=by_key[(index, seed)].watertight,
+        )
+        for seed in order
     )
 
 
@@ -238,8 +263,15 @@ def scene_glb(meshes: Sequence[tuple[int, str, object, np.ndarray]]) -> bytes:
     return scene.export(file_type="glb")
 
 
-def instance_panel(meshes: Sequence[object], intrinsics, background: np.ndarray, colour_index: Sequence[int] | None = None) -> np.ndarray:
-    """Camera-frame meshes rendered over a darkened ``background``, one palette colour each."""
+def instance_panel(
+    meshes: Sequence[object],
+    intrinsics,
+    background: np.ndarray,
+    colour_index: Sequence[int] | None = None,
+    colours: np.ndarray | None = None,
+) -> np.ndarray:
+    """Camera-frame meshes rendered over a darkened ``background``, one palette colour each
+    (or ``colours[i]``, ``(N, 3)`` uint8, for mesh ``i``)."""
     from scenecomplete.geometry.render import render_meshes
 
     panel = (np.asarray(background) * 0.35).astype(np.uint8)
@@ -247,20 +279,28 @@ def instance_panel(meshes: Sequence[object], intrinsics, background: np.ndarray,
         return panel
     result = render_meshes(list(meshes), intrinsics)
     hit = result.instance >= 0
-    indices = np.asarray(colour_index if colour_index is not None else range(len(meshes)))
-    colours = PALETTE[indices % len(PALETTE)]
+    if colours is None:
+        indices = np.asarray(colour_index if colour_index is not None else range(len(meshes)))
+        colours = PALETTE[indices % len(PALETTE)]
     shade = np.clip(result.shading, 0.25, 1.0)[..., None]
     panel[hit] = (colours[result.instance[hit]] * shade[hit]).astype(np.uint8)
     return panel
 
 
-def preview_image(store: ArtifactStore, frame_ref: FrameRef, meshes: Sequence[tuple[int, str, object, np.ndarray]]) -> np.ndarray:
-    """Input RGB beside the reconstruction rendered from the camera, shaded, one colour per object."""
+def preview_image(
+    store: ArtifactStore,
+    frame_ref: FrameRef,
+    meshes: Sequence[tuple[int, str, object, np.ndarray]],
+    *,
+    colours: np.ndarray | None = None,
+) -> np.ndarray:
+    """Input RGB beside the reconstruction rendered from the camera, shaded, one colour per object
+    (the palette's, or ``colours``: ``(N, 3)`` uint8 per mesh)."""
     rgb = store.get_image(frame_ref.rgb)
     placed = []
     for _, _, mesh, pose in meshes:
         m = mesh.copy()
         m.apply_transform(pose)
         placed.append(m)
-    render = instance_panel(placed, frame_ref.intrinsics, rgb, [index for index, *_ in meshes])
+    render = instance_panel(placed, frame_ref.intrinsics, rgb, [index for index, *_ in meshes], colours)
     return np.concatenate([rgb, render], axis=1)

@@ -1,19 +1,19 @@
 """Classical generator: geometric shape completion, metric and in the camera frame.
 
-Each seed picks a candidate family (``families[seed % len(families)]``) and, on later rounds
-through the list (``seed // len(families)``), a different initialisation or prior of that
-family, so the seeds of one object are genuinely different hypotheses for the select stage.
 Every family proposes an occupancy in a voxel grid standing on the table; the shared finishing
 step carves it by what the camera saw empty, keeps it above the table (or the object it is
 stacked on), keeps the observed surface inside it, and closes it with marching cubes (see
 :mod:`scenecomplete.backends.classical.shapes`).
 
-The default order puts the best family first (seed 0, ``auto``: a wall-thickness shell for
-what looks thin-walled — a vessel seen into, a plate, a lid, a rim the camera sees through —
-and the best superquadric for everything else), then the most different plausible
-alternatives: the carved footprint extrusion (seed 1), ``auto``'s runner-up (seed 2: the other
-side of its decision, or the next superquadric orientation), mirror symmetry, revolution and the
-visual hull.
+Seed 0 is the best guess: the first family (``auto``: a wall-thickness shell for what looks
+thin-walled — a vessel seen into, a plate, a lid, a rim the camera sees through — and the best
+superquadric for everything else) with the default growth and thickness prior. Every later seed
+draws the hidden geometry from explicit priors (:mod:`.priors`): the family (extrusion, the
+other side of ``auto``'s decision, mirror symmetry, revolution, the visual hull, ...), which of
+its alternatives (orientation, symmetry plane, wall thickness), how far the hidden side grows
+and extends along the viewing ray, and how deep thin parts reach. The finishing step carves
+every draw by the same observation, so the seeds agree on what was seen and differ where
+nothing was.
 """
 
 from __future__ import annotations
@@ -26,8 +26,9 @@ from typing import Any, ClassVar
 
 import cv2
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
+from scenecomplete.backends.classical.priors import HiddenPrior, draw_prior
 from scenecomplete.backends.classical.shapes.extrusion import extrusion_occupancy
 from scenecomplete.backends.classical.shapes.freespace import free_space_from_depth
 from scenecomplete.backends.classical.shapes.revolution import revolution_occupancy
@@ -96,11 +97,15 @@ class ClassicalGenerateConfig(BackendConfig):
 
     stage: ClassVar[str] = "generate"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "2"
+    version: ClassVar[str] = "3"
 
     families: tuple[str, ...] = Field(
         default=("auto", "extrusion", "runner_up", "symmetry", "revolution", "visual_hull"),
-        description="Families by seed: seed s uses families[s % len]; the first is the default (seed 0).",
+        description="Families the seeds draw from: seed 0 uses the first, later seeds draw one by family_weights.",
+    )
+    family_weights: tuple[float, ...] | None = Field(
+        default=None,
+        description="Prior weight of each of families for seeds after 0 (None: priors.FAMILY_WEIGHTS by name).",
     )
     free_margin: float = Field(
         default=0.003, gt=0, description="Metres a point must lie in front of the seen depth to be empty."
@@ -161,6 +166,14 @@ class ClassicalGenerateConfig(BackendConfig):
             raise ValueError(f"unknown families {unknown} (known: {', '.join(FAMILIES)})")
         return value
 
+    @model_validator(mode="after")
+    def _weights_per_family(self) -> ClassicalGenerateConfig:
+        weights = self.family_weights
+        if weights is not None and (len(weights) != len(self.families) or min(weights) < 0 or sum(weights) <= 0):
+            raise ValueError(f"family_weights needs one non-negative weight per family ({len(self.families)}), "
+                             f"not all 0; got {weights}")
+        return self
+
     def key_params(self) -> dict[str, Any]:
         # The voxel cap refuses an object or lets it through unchanged: it is in no key.
         params = super().key_params()
@@ -188,10 +201,10 @@ class ClassicalGenerator:
         self._observations: OrderedDict[str, Observation] = OrderedDict()
         self._lock = threading.Lock()
 
-    def family_for_seed(self, seed: int) -> tuple[str, int]:
-        """The family name and round a seed selects."""
-        families = self.config.families
-        return families[seed % len(families)], seed // len(families)
+    def prior_for_seed(self, seed: int) -> HiddenPrior:
+        """The hidden-geometry assumptions of a seed's hypothesis (:func:`.priors.draw_prior`)."""
+        c = self.config
+        return draw_prior(seed, c.families, grow=c.grow, grow_back=c.grow_back, weights=c.family_weights)
 
     def observe(self, request: GenerationInput) -> Observation:
         """The object's voxel observation (grid, cleaned points, free space, amodal cone)."""
@@ -283,9 +296,13 @@ class ClassicalGenerator:
 
     def occupancy(self, observation: Observation, seed: int) -> np.ndarray:
         """``(nx, ny, nz)`` bool finished occupancy of the seed's hypothesis."""
-        family, round_ = self.family_for_seed(seed)
+        prior = self.prior_for_seed(seed)
         return finish_occupancy(
-            FAMILIES[family](observation, round_), observation, grow=self.config.grow, grow_back=self.config.grow_back
+            FAMILIES[prior.family](observation, prior.round),
+            observation,
+            grow=prior.grow,
+            grow_back=prior.grow_back,
+            reach_scale=prior.reach_scale,
         )
 
     def generate(self, request: GenerationInput, seed: int) -> GeneratedShape:

@@ -37,6 +37,11 @@ terms, its penetration with the others, and the support it gives the others
 ranking by the scene score. Each hypothesis's terms also record ``unary`` (the weighted sum of
 the unary terms), ``score``, ``registration_fitness`` and ``volume`` (m^3).
 
+Weights and samples (:mod:`.sampling`): each hypothesis's posterior weight is the softmax of
+the reported scores of its object at ``temperature`` (recorded as the term ``weight``), and
+``samples`` complete scenes are drawn from ``exp(scene score / temperature)``, the selected
+scene first.
+
 Known limit: every term looks at what the camera saw, so among hypotheses that all agree with
 the observation (a generator that carves by free space makes them so) the one that fits the
 visible surface most tightly wins, whatever its hidden part looks like.
@@ -53,10 +58,11 @@ import cv2
 import numpy as np
 from pydantic import Field
 
+from scenecomplete.backends.classical.sampling import draw_scenes, softmax
 from scenecomplete.errors import SceneCompleteError
 from scenecomplete.geometry.render import MeshRaycaster
 from scenecomplete.model import CameraIntrinsics
-from scenecomplete.stages.contracts import Candidate, SceneContext, Selection
+from scenecomplete.stages.contracts import Candidate, SceneContext, SceneSample, Selection
 from scenecomplete.stages.registry import BackendConfig
 
 
@@ -69,7 +75,7 @@ class ClassicalSelectConfig(BackendConfig):
 
     stage: ClassVar[str] = "select"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "1"
+    version: ClassVar[str] = "2"
 
     # Evidence thresholds.
     depth_tolerance: float = Field(
@@ -134,12 +140,27 @@ class ClassicalSelectConfig(BackendConfig):
         description="Reward per unit of the registration fitness (0: the depth terms already measure it).",
     )
     hypothesis_prior: tuple[float, ...] = Field(
-        default=(1.0,),
+        default=(2.0,),
         description="Reward added to hypothesis k (the generator's seed k), k < len; later seeds get 0. It is the "
-        "generators' own ranking (seed 0 is their best guess): on the development scenes (benchmark seeds "
-        "100-139) every smaller reward for seed 0 lowered MIoU, as the evidence terms only see the visible "
-        "surface (see the module's known limit). Set (0.0,) to let the evidence alone decide.",
+        "generators' own ranking (seed 0 is their best guess, later seeds explore what was not seen), and the "
+        "evidence terms only see the visible surface (see the module's known limit). Set (0.0,) to let the "
+        "evidence alone decide.",
     )
+    # Posterior and samples.
+    temperature: float = Field(
+        default=1.0, gt=0.0, description="Scores are read as log-posteriors at this temperature (weights, samples)."
+    )
+    samples: int = Field(
+        default=1, ge=1, le=64, description="Complete scenes drawn from the scene score; the first is the selected one."
+    )
+    sample_sweeps: int = Field(default=2, ge=1, description="Gibbs sweeps over the objects between two drawn scenes.")
+    sample_max_penetration: float = Field(
+        default=0.05, ge=0.0, description="A sample never moves an object to a hypothesis penetrating others more."
+    )
+    sample_max_floating: float = Field(
+        default=0.34, ge=0.0, description="A sample never moves an object to a hypothesis floating more (1: 4 cm)."
+    )
+    sample_seed: int = Field(default=0, description="Seed of the sampler's random stream.")
     # Search.
     exhaustive_limit: int = Field(
         default=4096, ge=1, description="Try every combination when there are at most this many; otherwise ICM."
@@ -228,7 +249,50 @@ def select_scene(context: SceneContext, candidates: Sequence[Candidate], config:
         chosen = hypotheses[i][choice[i]].candidate.hypothesis_index
         ranking[i].remove(chosen)
         ranking[i].insert(0, chosen)
-    return Selection(ranking=ranking, scores=scores, terms=terms)
+    weights = _posterior_weights(hypotheses, scores, config)
+    for key, weight in weights.items():
+        terms[key]["weight"] = weight
+    samples = _samples(objects, hypotheses, scene, choice, config)
+    return Selection(ranking=ranking, scores=scores, terms=terms, weights=weights, samples=samples)
+
+
+def _posterior_weights(
+    hypotheses: dict[int, list[_Hypothesis]], scores: dict[tuple[int, int], float], config: ClassicalSelectConfig
+) -> dict[tuple[int, int], float]:
+    """Each hypothesis's weight: the softmax of its object's reported scores (sums to 1 per object)."""
+    weights = {}
+    for i, group in hypotheses.items():
+        keys = [(i, h.candidate.hypothesis_index) for h in group]
+        for key, weight in zip(keys, softmax([scores[k] for k in keys], config.temperature)):
+            weights[key] = float(weight)
+    return weights
+
+
+def _samples(
+    objects: list[int],
+    hypotheses: dict[int, list[_Hypothesis]],
+    scene: _SceneScore,
+    choice: dict[int, int],
+    config: ClassicalSelectConfig,
+) -> tuple[SceneSample, ...]:
+    """The selected scene and, with ``samples`` > 1, scenes drawn from the scene score."""
+    drawn = draw_scenes(
+        objects,
+        {i: len(hypotheses[i]) for i in objects},
+        choice,
+        scene.conditional,
+        scene.total,
+        samples=config.samples,
+        temperature=config.temperature,
+        sweeps=config.sample_sweeps,
+        max_penetration=config.sample_max_penetration,
+        max_floating=config.sample_max_floating,
+        seed=config.sample_seed,
+    )
+    return tuple(
+        SceneSample({i: hypotheses[i][c[i]].candidate.hypothesis_index for i in objects}, score, weight)
+        for c, score, weight in zip(drawn.choices, drawn.scores, drawn.weights)
+    )
 
 
 def _group(candidates: Sequence[Candidate], object_count: int) -> dict[int, list[Candidate]]:

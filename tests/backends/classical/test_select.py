@@ -111,11 +111,11 @@ def test_scores_terms_and_ranking_agree(box_on_table) -> None:
 def test_default_prior_keeps_seed_zero_unless_the_evidence_clearly_disagrees(box_on_table) -> None:
     scene, candidates, evidence_only = box_on_table
     default = select_scene(scene.context, candidates, ClassicalSelectConfig())
-    assert {key: terms["prior"] for key, terms in default.terms.items()} == {(0, 0): 1.0, (0, 1): 0.0, (0, 2): 0.0}
+    assert {key: terms["prior"] for key, terms in default.terms.items()} == {(0, 0): 2.0, (0, 1): 0.0, (0, 2): 0.0}
     gap = evidence_only.scores[(0, 1)] - evidence_only.scores[(0, 0)]
     assert gap > 0
     # The inflated seed 0 loses on evidence alone; with the prior it wins exactly when the gap is smaller.
-    assert (default.ranking[0][0] == 0) == (gap < 1.0)
+    assert (default.ranking[0][0] == 0) == (gap < 2.0)
 
 
 def test_below_table_is_penalised(box_on_table) -> None:
@@ -253,3 +253,22 @@ def test_five_objects_four_hypotheses_each_within_a_second_and_a_half() -> None:
     elapsed = time.perf_counter() - start
     assert all(selection.ranking[k][0] == 0 for k in range(5))
     assert elapsed < 1.5
+
+
+def test_weights_are_a_softmax_of_the_scores_per_object(box_on_table) -> None:
+    scene, candidates, selection = box_on_table
+    weights = [selection.weights[(0, h)] for h in range(3)]
+    assert sum(weights) == pytest.approx(1.0)
+    scores = np.array([selection.scores[(0, h)] for h in range(3)])
+    expected = np.exp(scores - scores.max()) / np.exp(scores - scores.max()).sum()  # temperature 1
+    assert weights == pytest.approx(expected.tolist())
+    assert all(selection.terms[(0, h)]["weight"] == selection.weights[(0, h)] for h in range(3))
+    hot = select_scene(scene.context, candidates, ClassicalSelectConfig(hypothesis_prior=(0.0,), temperature=100.0))
+    assert max(hot.weights.values()) - min(hot.weights.values()) < 0.05
+
+
+def test_one_sample_is_the_selected_scene(box_on_table) -> None:
+    _, _, selection = box_on_table
+    assert len(selection.samples) == 1
+    assert selection.samples[0].choice == {0: selection.ranking[0][0]}
+    assert selection.samples[0].weight == 1.0

@@ -129,7 +129,34 @@ def beyond_reach(
     far = np.zeros(len(voxel_pixels), bool)
     far[inside] = (seen > 0) & np.isfinite(limit) & (voxel_depth[inside] - seen > limit)
     far = far.reshape(observed.shape)
-    # Observed voxels stand for their column below them (their 3x3 neighbourhood of columns).
+    return far & ~_below_seen(observed)
+
+
+def reach_ratio(
+    voxel_pixels: np.ndarray,
+    voxel_depth: np.ndarray,
+    seen_depth: np.ndarray,
+    reach: np.ndarray,
+    observed: np.ndarray,
+) -> np.ndarray:
+    """``(nx, ny, nz)`` float32: how far each voxel lies behind the seen surface, in units of
+    its pixel's reach (0 where no limit applies); ``ratio > s`` is :func:`beyond_reach` with the
+    reach scaled by ``s``, which lets a hypothesis draw how thick the hidden part is."""
+    inside = voxel_pixels >= 0
+    pixels = voxel_pixels[inside]
+    seen = seen_depth.ravel()[pixels]
+    limit = reach.ravel()[pixels]
+    ratio = np.zeros(len(voxel_pixels), np.float32)
+    limited = (seen > 0) & np.isfinite(limit) & (limit > 0)
+    behind = np.where(limited, voxel_depth[inside] - seen, 0.0)
+    ratio[inside] = np.where(limited, behind / np.where(limited, limit, 1.0), 0.0)
+    ratio = ratio.reshape(observed.shape)
+    ratio[_below_seen(observed)] = 0.0
+    return ratio
+
+
+def _below_seen(observed: np.ndarray) -> np.ndarray:
+    """Voxels with an observed voxel above them: they stand for their column below them (their
+    3x3 neighbourhood of columns)."""
     above = np.flip(np.logical_or.accumulate(np.flip(observed, axis=2), axis=2), axis=2)
-    above = ndimage.binary_dilation(above, np.ones((3, 3, 1), bool))
-    return far & ~above
+    return ndimage.binary_dilation(above, np.ones((3, 3, 1), bool))

@@ -21,7 +21,7 @@ from skimage.measure import marching_cubes
 
 from scenecomplete.backends.classical.shapes.freespace import FreeSpace
 from scenecomplete.backends.classical.shapes.support import SupportFrame, support_frame
-from scenecomplete.backends.classical.shapes.thickness import beyond_reach
+from scenecomplete.backends.classical.shapes.thickness import beyond_reach, reach_ratio
 from scenecomplete.errors import LimitExceeded
 
 
@@ -81,6 +81,11 @@ class Observation:
             another amodal mask without recomputing anything else.
         beyond: ``(nx, ny, nz)`` bool or None, voxels farther behind the seen surface than the
             local thickness prior allows (:mod:`.thickness`); the finished shape leaves them out.
+        reach: ``(nx, ny, nz)`` float32 or None, each voxel's distance behind the seen surface
+            in units of the thickness prior's reach (0 where none applies): a hypothesis that
+            scales the prior by ``s`` leaves out ``reach > s`` instead of ``beyond``.
+        behind_skin: ``(nx, ny, nz)`` bool or None, voxels right behind another object's seen
+            surface (its body); part of ``beyond``, and kept out whatever the reach scale.
         see_through: fraction of the object's filled silhouette through which the camera sees
             what lies behind it (:func:`.shell.see_through_fraction`; 0 when not measured).
         seen_into: fraction of the object's visible interior lying well behind the plane of its
@@ -99,6 +104,8 @@ class Observation:
     floor: np.ndarray
     voxel_pixels: np.ndarray | None = None
     beyond: np.ndarray | None = None
+    reach: np.ndarray | None = None
+    behind_skin: np.ndarray | None = None
     see_through: float = 0.0
     seen_into: float = 0.0
     memo: dict = field(default_factory=dict, repr=False)
@@ -243,9 +250,10 @@ def observe(
     observed = np.zeros(shape, bool)
     idx, inside = grid.index(local)
     observed[tuple(idx[inside].T)] = True
-    beyond = None
+    beyond, ratio, behind = None, None, None
     if ray_reach is not None:
         beyond = beyond_reach(voxel_pixels, voxel_depth, free_space.seen_depth, ray_reach, observed)
+        ratio = reach_ratio(voxel_pixels, voxel_depth, free_space.seen_depth, ray_reach, observed)
     if neighbour_skin is not None:
         inside_image = voxel_pixels >= 0
         behind = np.zeros(len(voxel_pixels), bool)
@@ -274,6 +282,8 @@ def observe(
         floor=floor,
         voxel_pixels=voxel_pixels.astype(np.int32),
         beyond=beyond,
+        reach=ratio,
+        behind_skin=behind,
         see_through=see_through,
         seen_into=seen_into,
     )
@@ -357,26 +367,34 @@ def _floor_under(observed: np.ndarray, others: np.ndarray, grid: VoxelGrid) -> n
 
 
 def finish_occupancy(
-    occupancy: np.ndarray, observation: Observation, *, grow: int = 0, grow_back: int = 0
+    occupancy: np.ndarray, observation: Observation, *, grow: int = 0, grow_back: int = 0, reach_scale: float = 1.0
 ) -> np.ndarray:
     """Make a family's proposal consistent with the observation; ``(nx, ny, nz)`` bool.
 
     With ``grow``, the proposal is first dilated by that many voxels: only its hidden side
     keeps the growth (the seen side is carved back), which errs on the side of a back that
-    reaches too far rather than not far enough. Seen-empty voxels are removed, and so is everything below the floor (the table is the
+    reaches too far rather than not far enough. A negative ``grow_back`` peels that many voxels
+    off the proposal's back (the side facing away from the camera) instead. Seen-empty voxels are removed, and so is everything below the floor (the table is the
     grid's bottom, and where the object is stacked on another, that one's surface),
     voxels holding observed points are added, cavities are filled, and only the pieces that
     touch the observed surface are kept (a carve can cut off slivers that belong to nothing).
+    ``reach_scale`` scales the thickness prior's reach (1: the prior as it is).
     """
     _, _, zs = observation.grid.axes()
     above_floor = zs[None, None, :] >= observation.floor[:, :, None]
     allowed = ~observation.free & above_floor
-    if observation.beyond is not None:
+    if reach_scale != 1.0 and observation.reach is not None:
+        allowed &= ~(observation.reach > reach_scale)
+        if observation.behind_skin is not None:
+            allowed &= ~observation.behind_skin
+    elif observation.beyond is not None:
         allowed &= ~observation.beyond
     if grow > 0:
         occupancy = ndimage.binary_dilation(occupancy, iterations=grow)
     if grow_back > 0:
         occupancy = _dilate_along_view(occupancy, observation, grow_back)
+    elif grow_back < 0:
+        occupancy = _erode_along_view(occupancy, observation, -grow_back)
     occ = (occupancy & allowed) | observation.observed
     # Filling cavities must not bring back what was carved.
     occ = (ndimage.binary_fill_holes(occ) & allowed) | observation.observed
@@ -393,18 +411,37 @@ def finish_occupancy(
     return occ
 
 
+def _view_ray(observation: Observation) -> np.ndarray:
+    """The camera's mean viewing ray through the object, a unit vector in the support frame."""
+    ray = np.median(observation.points, axis=0) - observation.frame.camera_center
+    return ray / max(np.linalg.norm(ray), 1e-9)
+
+
+def _shifted(occupancy: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """``occupancy`` moved by the integer voxel offset ``shift`` (what moves out is dropped)."""
+    moved = np.zeros_like(occupancy)
+    src = tuple(slice(max(0, -d), occupancy.shape[i] - max(0, d)) for i, d in enumerate(shift))
+    dst = tuple(slice(max(0, d), occupancy.shape[i] - max(0, -d)) for i, d in enumerate(shift))
+    moved[dst] = occupancy[src]
+    return moved
+
+
 def _dilate_along_view(occupancy: np.ndarray, observation: Observation, voxels: int) -> np.ndarray:
     """Extend an occupancy by ``voxels`` along the camera's mean viewing ray through the object."""
-    ray = np.median(observation.points, axis=0) - observation.frame.camera_center
-    ray /= max(np.linalg.norm(ray), 1e-9)
+    ray = _view_ray(observation)
     out = occupancy.copy()
     for step in range(1, voxels + 1):
-        shift = np.round(ray * step).astype(int)
-        moved = np.zeros_like(occupancy)
-        src = tuple(slice(max(0, -d), occupancy.shape[i] - max(0, d)) for i, d in enumerate(shift))
-        dst = tuple(slice(max(0, d), occupancy.shape[i] - max(0, -d)) for i, d in enumerate(shift))
-        moved[dst] = occupancy[src]
-        out |= moved
+        out |= _shifted(occupancy, np.round(ray * step).astype(int))
+    return out
+
+
+def _erode_along_view(occupancy: np.ndarray, observation: Observation, voxels: int) -> np.ndarray:
+    """Peel ``voxels`` layers off the back of an occupancy: a voxel stays only if the voxel
+    ``step`` further along the viewing ray is occupied too (the seen side is restored later)."""
+    ray = _view_ray(observation)
+    out = occupancy.copy()
+    for step in range(1, voxels + 1):
+        out &= _shifted(occupancy, -np.round(ray * step).astype(int))
     return out
 
 

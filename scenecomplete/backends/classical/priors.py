@@ -1,0 +1,89 @@
+"""What a classical hypothesis assumes about the part of an object the camera did not see.
+
+One view fixes an object's seen surface, its silhouette and the space in front of it; it says
+nothing about how far the object reaches behind that surface, which symmetry or family its
+hidden side follows, or how thick a wall is. A hypothesis is therefore a draw of those hidden
+quantities from explicit priors (:class:`HiddenPrior`), and every draw is carved by the same
+observation (free space, floor, observed surface) in the generator's finishing step, so all of
+them agree with what was seen and differ only where nothing was.
+
+Seed 0 is the generator's best guess (the default family and the priors' modes: today's
+hypothesis); every later seed draws from the priors with its own random stream, so the K seeds
+of an object are K independent samples rather than a fixed list of alternatives.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+FAMILY_WEIGHTS: Mapping[str, float] = {
+    "auto": 3.0,
+    "extrusion": 2.0,
+    "runner_up": 1.5,
+    "symmetry": 1.5,
+    "superquadric": 1.5,
+    "revolution": 1.0,
+    "shell": 1.0,
+    "visual_hull": 0.5,
+}
+"""Prior weight of each family for seeds after the first (relative; the default family leads)."""
+
+GROW_CHOICES = (0, 1, 2, 3)
+GROW_WEIGHTS = (0.2, 0.35, 0.3, 0.15)
+"""Voxels the hidden side grows by: the default (1) is the mode; the tail reaches farther."""
+GROW_BACK_RANGE = (-3, 4)
+"""Voxels a hidden back is extended by along the viewing ray (negative: peeled off it)."""
+REACH_SCALE_RANGE = (0.7, 2.5)
+"""Range of the log-uniform factor on the thickness prior's reach (how deep a thin part goes)."""
+ROUNDS = 3
+"""Each family's alternatives (superquadric orientations, symmetry planes, wall thicknesses)."""
+
+
+@dataclass(frozen=True)
+class HiddenPrior:
+    """One hypothesis's assumptions about the unseen part of an object.
+
+    Attributes:
+        family: the shape family that proposes the occupancy (``generate.FAMILIES``).
+        round: which of the family's alternatives (orientation rank, plane rank, wall).
+        grow: voxels the proposal's hidden side is grown by.
+        grow_back: voxels the proposal is extended by along the camera's viewing ray
+            (negative: voxels peeled off its back).
+        reach_scale: factor on the local-thickness prior (how far a thin part reaches back).
+    """
+
+    family: str
+    round: int
+    grow: int
+    grow_back: int
+    reach_scale: float
+
+
+def draw_prior(
+    seed: int, families: Sequence[str], *, grow: int, grow_back: int, weights: Sequence[float] | None = None
+) -> HiddenPrior:
+    """The hidden-geometry assumptions of hypothesis ``seed`` (module docstring).
+
+    Args:
+        seed: the hypothesis's seed; 0 is the default hypothesis (``families[0]``, ``grow``,
+            ``grow_back``, the prior's own reach).
+        families: the families to draw from, the default first.
+        grow, grow_back: the defaults of seed 0.
+        weights: relative prior weight of each family (default: :data:`FAMILY_WEIGHTS`).
+    """
+    if seed == 0:
+        return HiddenPrior(families[0], 0, grow, grow_back, 1.0)
+    rng = np.random.default_rng([seed, 15])
+    if weights is None:
+        weights = [FAMILY_WEIGHTS.get(name, 1.0) for name in families]
+    p = np.asarray(weights, dtype=np.float64)
+    family = families[int(rng.choice(len(families), p=p / p.sum()))]
+    round_ = int(rng.integers(ROUNDS))
+    grown = int(rng.choice(GROW_CHOICES, p=GROW_WEIGHTS))
+    back = int(rng.integers(GROW_BACK_RANGE[0], GROW_BACK_RANGE[1] + 1))
+    low, high = np.log(REACH_SCALE_RANGE)
+    reach = float(np.exp(rng.uniform(low, high)))
+    return HiddenPrior(family, round_, grown, back, reach)
