@@ -142,6 +142,8 @@ def run(
         "--set", help="Override one setting by its dotted key at any depth: segment.duplicate_iou=0.4, analysis.colour_merge=12, frame_budget_s=600 (docs/configuration.md)."
     )] = None,
     workers: Annotated[int, typer.Option(min=1, help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
+    shard: Annotated[Optional[str], typer.Option(
+        help="'i/N': only part i of N of the scenes (by a hash of the scene id), so N processes or machines split INPUT with no scene done twice.")] = None,
 ) -> None:
     """Reconstruct every frame of INPUT in this process (no Prefect server needed).
 
@@ -160,6 +162,7 @@ def run(
     from scenecomplete.pipeline.dataset import (
         DatasetInterrupted,
         SceneResult,
+        Shard,
         failure_line,
         in_process,
         run_scenes,
@@ -173,7 +176,7 @@ def run(
     for wanted in scene or []:
         check_scene_id(wanted, "--scene")
     reader = open_dataset(input, layout, limits=pipeline.ingest.limits)
-    scene_ids = _chosen_scenes(input, reader, scene)
+    scene_ids = Shard.parse(shard).select(_chosen_scenes(input, reader, scene))
     _preflight(pipeline)
     store = _open_out(out)
 

@@ -223,3 +223,15 @@ def test_the_config_files_seeds_hold_unless_the_command_line_sets_them(tmp_path,
         assert result.exit_code == 0, result.output
         manifest = ArtifactStore(str(out)).read_manifest("a")
         assert {len(placed.hypotheses) for placed in manifest.objects} == {expected}
+
+
+def test_shards_split_a_run_with_every_scene_done_once(tmp_path, plugins):
+    dataset = _frames(tmp_path / "frames", *(f"f{i}" for i in range(6)))
+    first, store = _run(tmp_path, dataset, SIMPLE_YAML, "--shard", "0/2")
+    second, _ = _run(tmp_path, dataset, SIMPLE_YAML, "--shard", "1/2")
+    assert first.exit_code == 0 and second.exit_code == 0, first.output + second.output
+    done = [_lines(result, ": complete") for result in (first, second)]
+    assert len(done[0]) + len(done[1]) == 6 and done[0] and done[1]
+    assert sorted(store.committed_scenes()) == [f"f{i}" for i in range(6)]
+    bad, _ = _run(tmp_path, dataset, SIMPLE_YAML, "--shard", "2/2")
+    assert bad.exit_code != 0 and "shard" in bad.output and "Traceback" not in bad.output
