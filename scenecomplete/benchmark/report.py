@@ -62,6 +62,7 @@ def write_report(out_dir: Path, summary: dict[str, Any], per_scene: list[dict[st
                   "|---|" + "---|" * len(categories)]
         for method, cats in summary["category_iou"].items():
             lines.append(f"| {_label(method)} | " + " | ".join(_fmt(cats.get(c, float('nan'))) for c in categories) + " |")
+    lines += _sample_lines(summary.get("samples"))
     stage_rows = [record["stage_seconds"] for record in per_scene if record.get("stage_seconds")]
     if stage_rows:
         stages = list(stage_rows[0])
@@ -79,6 +80,30 @@ def write_report(out_dir: Path, summary: dict[str, Any], per_scene: list[dict[st
     path = out_dir / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _sample_lines(rows: dict[str, Any] | None) -> list[str]:
+    """The samples' table (``--set select.samples=N``): coverage, diversity, fidelity, calibration, GC, cost."""
+    if not rows:
+        return []
+    ratio = rows["gc_robust"] / rows["gc_top1"] if rows["gc_top1"] else float("nan")
+    return [
+        "", f"Samples ({rows['samples_mean']:.1f} drawn scenes per scene on average, {rows['scenes']} scenes; "
+        "sample 0 is the top-1 scene):", "",
+        "| row | top-1 | samples |", "|---|---|---|",
+        f"| scene MIoU (best of N) ↑ | {_fmt(rows['top1_miou'])} | {_fmt(rows['best_of_n_miou'])} |",
+        f"| scene CD ×1e4 (best of N) ↓ | {_fmt(rows['top1_cd'], 1e4)} | {_fmt(rows['best_of_n_cd'], 1e4)} |",
+        f"| free-space violation (share of volume; mean over samples) ↓ | {_fmt(rows['free_space_top1'], 1, 4)} | "
+        f"{_fmt(rows['free_space_samples'], 1, 4)} |",
+        f"| depth disagreement mm (mean over samples) ↓ | {_fmt(rows['depth_disagreement_top1'], 1e3, 2)} | "
+        f"{_fmt(rows['depth_disagreement_samples'], 1e3, 2)} |",
+        f"| GC % (top-1 grasps / robust grasps) ↓ | {_fmt(rows['gc_top1'], 1, 1)} | {_fmt(rows['gc_robust'], 1, 1)} "
+        f"({_ratio(ratio)}) |",
+        f"| diversity (mean pairwise 1 - IoU per object) | | {_fmt(rows['diversity'])} |",
+        f"| calibration: Spearman(uncertainty, 1 - IoU), {rows['calibration_objects']} objects ↑ | | "
+        f"{_fmt(rows['calibration_spearman'])} |",
+        f"| pipeline seconds per sample | | {_fmt(rows['seconds_per_sample'], 1, 2)} |",
+    ]
 
 
 def _plots(out_dir: Path, summary: dict[str, Any], per_scene: list[dict[str, Any]]) -> None:

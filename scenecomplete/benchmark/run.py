@@ -31,7 +31,7 @@ from scenecomplete.datasets import open_dataset
 from scenecomplete.datasets.io import join_url
 from scenecomplete.datasets.meshes import object_mesh_in_camera
 from scenecomplete.errors import ConfigError, InputError
-from scenecomplete.evaluation import MetricsConfig, scene_metrics
+from scenecomplete.evaluation import MetricsConfig, sample_metrics, scene_metrics, spearman
 from scenecomplete.evaluation.matching import match_by_masks
 from scenecomplete.evaluation.volume import object_iou
 from scenecomplete.model import SceneFailure, SceneSample
@@ -121,7 +121,8 @@ def _category(name: str) -> str:
 
 class PipelineMethod:
     """The pipeline as a benchmark method; also yields the seed-0-only scene for comparison and
-    keeps every object's hypotheses (``last_hypotheses``) for the best-of-K row."""
+    keeps every object's hypotheses (``last_hypotheses``) for the best-of-K row. With
+    ``--set select.samples=N`` (N > 1) each scene also gets the sample rows (:func:`score_samples`)."""
 
     def __init__(
         self, out_dir: Path, profile: str, seeds: int, overrides: dict[str, Any] | None = None, workers: int = 1
@@ -130,6 +131,7 @@ class PipelineMethod:
         from scenecomplete.storage import ArtifactStore
 
         self.config = load_pipeline_config(profile, seeds=seeds, overrides=overrides)
+        self.samples = int(getattr(self.config.stage("select"), "samples", 1))
         self.store = ArtifactStore(str(out_dir / "pipeline-store"))
         self.last_timings: dict[str, float] = {}
         self.last_manifest: Any = None  # the real-data benchmark reads the stored segmentation through it
@@ -350,6 +352,9 @@ def score_scene(
         else:
             reconstructions[method] = BASELINES[method](sample)
             seconds[method] = time.perf_counter() - started
+    if pipeline is not None and pipeline.samples > 1 and "pipeline" in reconstructions:
+        record["samples"] = _jsonable(score_samples(sample, pipeline, reconstructions["pipeline"], gt_meshes, gt_masks,
+                                                    table))
     for method, recon in reconstructions.items():
         started = time.perf_counter()
         result = scene_metrics(
@@ -362,6 +367,60 @@ def score_scene(
         record["methods"][method] = _jsonable(result)
     record["_reconstructions"] = reconstructions
     return record
+
+
+def score_samples(
+    sample: SceneSample,
+    pipeline: PipelineMethod,
+    top1: Reconstruction,
+    gt_meshes: Sequence[trimesh.Trimesh],
+    gt_masks: np.ndarray,
+    table: np.ndarray,
+) -> dict[str, Any]:
+    """The sample rows of a scene the pipeline drew samples for (``evaluation.samples``), read
+    back through ``load_scene`` as a user would."""
+    from scenecomplete.pipeline.completed import load_scene
+
+    scene = load_scene(pipeline.store, sample.frame.scene_id)
+    order = [placed.object_index for placed in scene.manifest.objects]
+    drawn = [s.meshes() for s in scene.samples] or [scene.meshes()]
+    scenes = [[meshes[index] for index in order] for meshes in drawn]
+    uncertainty = [scene.uncertainty[index].value if index in scene.uncertainty else 0.0 for index in order]
+    started = time.perf_counter()
+    result = sample_metrics(gt_meshes, gt_masks, table, scenes, top1.masks, uncertainty, sample.frame.depth,
+                            sample.frame.intrinsics, rng=0)
+    result["metric_seconds"] = time.perf_counter() - started
+    result["weights"] = [s.weight for s in scene.samples]
+    return result
+
+
+def aggregate_samples(per_scene: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The benchmark's sample rows: means over scenes, Spearman over every matched object."""
+    rows = [record["samples"] for record in per_scene if "samples" in record]
+    if not rows:
+        return None
+    pairs = [pair for row in rows for pair in row["calibration"]]
+    seconds = [record["methods"]["pipeline"]["method_seconds"] / record["samples"]["samples"]
+               for record in per_scene if "samples" in record and "pipeline" in record["methods"]]
+    return {
+        "scenes": len(rows),
+        "samples_mean": _finite_mean([row["samples"] for row in rows]),
+        "top1_miou": _finite_mean([row["sample_miou"][0] for row in rows]),
+        "best_of_n_miou": _finite_mean([row["best_of_n_miou"] for row in rows]),
+        "top1_cd": _finite_mean([row["sample_cd"][0] for row in rows]),
+        "best_of_n_cd": _finite_mean([row["best_of_n_cd"] for row in rows]),
+        "diversity": _finite_mean([row["diversity"] for row in rows]),
+        "free_space_top1": _finite_mean([row["free_space"][0] for row in rows]),
+        "free_space_samples": _finite_mean([float(np.mean(row["free_space"])) for row in rows]),
+        "depth_disagreement_top1": _finite_mean([row["depth_disagreement"][0] for row in rows]),
+        "depth_disagreement_samples": _finite_mean([float(np.mean(row["depth_disagreement"])) for row in rows]),
+        "calibration_spearman": spearman([p["uncertainty"] for p in pairs], [p["error"] for p in pairs]),
+        "calibration_objects": len(pairs),
+        "gc_top1": _finite_mean([row["gc_top1"] for row in rows]),
+        "gc_robust": _finite_mean([row["gc_robust"] for row in rows]),
+        "seconds_per_sample": _finite_mean(seconds),
+        "metric_seconds": _finite_mean([row["metric_seconds"] for row in rows]),
+    }
 
 
 def aggregate(per_scene: list[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
@@ -395,6 +454,7 @@ def aggregate(per_scene: list[dict[str, Any]], methods: Sequence[str]) -> dict[s
             ratios[method] = {k: row[k] / base[k] if base[k] else float("nan") for k in ("miou", "cd", "gc")}
     return {
         "methods": table,
+        "samples": aggregate_samples(per_scene),
         "ratios_vs_partial": ratios,
         "category_iou": {m: {c: float(np.mean(v)) for c, v in cats.items()} for m, cats in categories.items()},
         "category_counts": {m: {c: len(v) for c, v in cats.items()} for m, cats in categories.items()},

@@ -84,3 +84,22 @@ def test_the_pipelines_ingest_limits_bind_the_frames_the_benchmark_reads(tiny_se
                             overrides={"ingest.limits.max_pixels": 320 * 240 - 1})
     assert summary["scenes"] == 0 and list(summary["failed"]) == ["test-000000-000000"]
     assert "ingest.limits.max_pixels" in summary["failed"]["test-000000-000000"]
+
+
+def test_samples_get_their_rows_and_their_table(tiny_set, tmp_path):
+    metrics = MetricsConfig(n_volume_samples=100_000, n_object_volume_samples=20_000, n_surface_points=256,
+                            n_object_surface_points=128, compute_gc=False, compute_mmd=False)
+    summary = run_benchmark(tmp_path, dataset_url=str(tiny_set), methods=["pipeline"], seeds=3, metrics=metrics,
+                            previews=0, overrides={"select.samples": 3})
+    rows = summary["samples"]
+    assert rows["scenes"] == 1 and 2 <= rows["samples_mean"] <= 3
+    assert rows["best_of_n_miou"] >= rows["top1_miou"]
+    assert rows["best_of_n_cd"] <= rows["top1_cd"]
+    assert 0.0 < rows["diversity"] < 1.0
+    assert rows["free_space_samples"] >= 0.0 and rows["depth_disagreement_samples"] > 0.0
+    assert rows["calibration_objects"] >= 1 and rows["seconds_per_sample"] > 0
+    scene = json.loads(next((tmp_path / "scenes").glob("*.json")).read_text())
+    assert scene["samples"]["sample_miou"][0] == pytest.approx(scene["methods"]["pipeline"]["miou"], abs=0.03)
+    assert sum(scene["samples"]["weights"]) == pytest.approx(1.0)
+    report = (tmp_path / "report.md").read_text()
+    assert "scene MIoU (best of N)" in report and "calibration: Spearman" in report
