@@ -144,12 +144,16 @@ def run(
     workers: Annotated[int, typer.Option(min=1, help="Threads overlapping a scene's objects and seeds.")] = DEFAULT_WORKERS,
     shard: Annotated[Optional[str], typer.Option(
         help="'i/N': only part i of N of the scenes (by a hash of the scene id), so N processes or machines split INPUT with no scene done twice.")] = None,
+    samples: Annotated[Optional[int], typer.Option(
+        min=1, max=64, help="Also draw N complete scenes (samples/<k>/scene.glb, samples.json, per-object uncertainty); "
+        "without --seeds, max(N, 4) hypotheses per object. Top-1 stays scene.glb.")] = None,
 ) -> None:
     """Reconstruct every frame of INPUT in this process (no Prefect server needed).
 
     Each scene's result is OUT/scenes/<scene_id>/manifest.json (written last), which names its
     files under OUT/scenes/<scene_id>/v/<version>/: scene.glb, objects/*.ply, poses.json and
-    preview.png (see docs/storage.md); each scene's line says where its scene.glb is. A scene
+    preview.png (see docs/storage.md), and with --samples N the drawn scenes and their uncertainty
+    (docs/samples.md); each scene's line says where its scene.glb is. A scene
     that fails for any reason (a bad file, frame_budget_s (default 300 s) or max_objects
     (default 40) exceeded, an internal error) gets a failed manifest there saying in which
     stage, object and seed, and why; the others go on. OUT/runs/run-<time>.json lists every
@@ -172,6 +176,9 @@ def run(
     from scenecomplete.pipeline.runner import reconstruct_frame
     from scenecomplete.validation import check_scene_id
 
+    if samples is not None:
+        seeds = seeds if seeds is not None else max(samples, 4)
+        set_ = [*(set_ or []), f"select.samples={samples}"]
     pipeline = _pipeline_config(profile, seeds, set_, config)
     for wanted in scene or []:
         check_scene_id(wanted, "--scene")

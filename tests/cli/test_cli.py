@@ -235,3 +235,21 @@ def test_shards_split_a_run_with_every_scene_done_once(tmp_path, plugins):
     assert sorted(store.committed_scenes()) == [f"f{i}" for i in range(6)]
     bad, _ = _run(tmp_path, dataset, SIMPLE_YAML, "--shard", "2/2")
     assert bad.exit_code != 0 and "shard" in bad.output and "Traceback" not in bad.output
+
+
+def test_samples_draw_scenes_beside_the_top1_and_set_the_hypotheses(tmp_path, plugins):
+    dataset = _frames(tmp_path / "frames", "a")
+    config = tmp_path / "pipeline.yaml"
+    config.write_text(SIMPLE_YAML.replace("select: simple\n", "select: classical\n"))
+    for extra, hypotheses in (([], 4), (["--seeds", "3"], 3)):
+        out = tmp_path / f"out{hypotheses}"
+        result = runner.invoke(app, ["run", str(dataset), "--out", str(out), "--config", str(config), "--samples", "3",
+                                     *extra])
+        assert result.exit_code == 0, result.output
+        store = ArtifactStore(str(out))
+        manifest = store.read_manifest("a")
+        assert {len(placed.hypotheses) for placed in manifest.objects} == {hypotheses}
+        assert "samples" in manifest.files and "sample/0/scene_glb" in manifest.files
+        assert manifest.files["scene_glb"].key.endswith(f"v/{manifest.version}/scene.glb")
+    result = runner.invoke(app, ["run", str(dataset), "--out", str(tmp_path / "o"), "--samples", "0"])
+    assert result.exit_code == 2 and "--samples" in result.output
