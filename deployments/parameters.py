@@ -41,7 +41,8 @@ class DatasetRun(_Parameters):
     layout: str | None = Field(default=None, description="Reader name; None: detected.")
     config: PipelineChoice = Field(default_factory=PipelineChoice, description="Pipeline: profile, seeds, overrides.")
     max_in_flight: int = Field(default=8, ge=1, description="Scenes submitted but not finished, at most.")
-    storage_block: str | None = Field(default=None, description="S3Storage block with the store's credentials.")
+    storage_block: str | None = Field(default=None, description="S3Storage block: the S3 server of the dataset and the results.")
+    shard: str | None = Field(default=None, description="'i/N': only part i of N of the scenes (N runs split a dataset).")
 
 
 class ReprocessRun(DatasetRun):

@@ -4,20 +4,24 @@
     prefect concurrency-limit create gpu 1                   # GPU profiles: one model at a time
     python -m deployments.serve --dataset /data/frames --out file:///data/results
 
-    prefect deployment run reconstruct-dataset/on-demand              # the defaults given above
-    prefect deployment run reconstruct-dataset/on-demand \\
+    prefect deployment run reconstruct-dataset/local                  # the defaults given above
+    prefect deployment run reconstruct-dataset/local \\
         --param dataset_url=/data/other --param out_url=s3://bucket/other --param storage_block=results
 
-Four deployments: ``reconstruct-dataset/on-demand``, ``reconstruct-scene/on-demand``,
-``evaluate-dataset/on-demand`` and ``reprocess-dataset/nightly`` (cron, 02:00 UTC by default:
+Four deployments: ``reconstruct-dataset/local``, ``reconstruct-scene/local``,
+``evaluate-dataset/local`` and ``reprocess-dataset/local-nightly`` (cron, 02:00 UTC by default:
 brings every scene up to date with the backends installed here, recomputing only what a changed
 stage invalidates). Runs execute in this process, scenes on its task runner
-(``$SCENECOMPLETE_TASK_RUNNER``, see ``flows.runners``).
+(``$SCENECOMPLETE_TASK_RUNNER``, see ``flows.runners``). The names differ from ``prefect.yaml``'s
+(``on-demand``, ``nightly``), so serving never overwrites the work-pool deployments, nor pauses
+their schedules when it stops. Served runs send heartbeats, and the crash automation is made
+at start (``deployments.setup``), so a run whose process is killed is marked Crashed.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -47,19 +51,19 @@ def build_deployments(
     tags = ["scenecomplete"]
     return [
         reconstruct_dataset.with_options(task_runner=task_runner).to_deployment(
-            "on-demand", parameters=DatasetRun(**base).parameters(), tags=tags,
+            "local", parameters=DatasetRun(**base).parameters(), tags=tags,
             description="Reconstruct every scene of a dataset that is not up to date.",
         ),
         reconstruct_scene_flow.to_deployment(
-            "on-demand", parameters=SceneRun(**base).parameters(), tags=tags,
+            "local", parameters=SceneRun(**base).parameters(), tags=tags,
             description="Reconstruct one scene, every stage its own task (set scene_id).",
         ),
         evaluate_dataset.with_options(task_runner=task_runner).to_deployment(
-            "on-demand", parameters=EvaluationRun(**base).parameters(), tags=tags,
+            "local", parameters=EvaluationRun(**base).parameters(), tags=tags,
             description="Reconstruct and score a dataset with ground truth beside the baselines.",
         ),
         reprocess.with_options(task_runner=task_runner).to_deployment(
-            "nightly", cron=cron, parameters=ReprocessRun(**base).parameters(), tags=[*tags, "nightly"],
+            "local-nightly", cron=cron, parameters=ReprocessRun(**base).parameters(), tags=[*tags, "nightly"],
             description="Bring every scene up to date with the installed backends; only what changed recomputes.",
         ),
     ]
@@ -75,6 +79,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--limit", type=int, default=None, help="flow runs at once in this process")
     args = parser.parse_args(argv)
     from prefect import serve
+
+    from deployments.setup import HEARTBEAT_SECONDS, ensure_crash_automation
+
+    os.environ.setdefault("PREFECT_FLOWS_HEARTBEAT_FREQUENCY", str(HEARTBEAT_SECONDS))  # the runs inherit it
+    ensure_crash_automation()
 
     serve(
         *build_deployments(args.dataset, args.out, profile=args.profile, storage_block=args.storage_block, cron=args.cron),
