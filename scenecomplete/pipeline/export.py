@@ -24,7 +24,7 @@ from scenecomplete.model import (
     StageTiming,
 )
 from scenecomplete.pipeline.config import PipelineConfig
-from scenecomplete.pipeline.results import RegisterResult, SegmentResult, SelectResult
+from scenecomplete.pipeline.results import RegisterResult, SegmentResult, SelectResult, SimulateResult
 from scenecomplete.pipeline.samples import uncertainty_colours, write_samples
 from scenecomplete.storage import ArtifactStore
 
@@ -60,13 +60,18 @@ def commit_scene(
     status: SceneStatus,
     message: str,
     timings: Sequence[StageTiming],
+    *,
+    simulation: SimulateResult | None = None,
 ) -> SceneManifest:
-    """Write the chosen scene's files under a fresh version folder, then commit its manifest."""
+    """Write the chosen scene's files under a fresh version folder, then commit its manifest.
+
+    ``simulation`` (the simulate step's result) adds the simulator files beside ``scene.glb``
+    and the settle check to the manifest's metrics."""
     scene = frame_ref.scene_id
     version = store.new_scene_version()
     try:
         manifest = _write_scene(
-            store, version, frame_ref, config, segmentation, registered, selection, status, message, timings
+            store, version, frame_ref, config, segmentation, registered, selection, status, message, timings, simulation
         )
     except BaseException:
         _discard(store, scene, version)
@@ -108,11 +113,13 @@ def _write_scene(
     status: SceneStatus,
     message: str,
     timings: Sequence[StageTiming],
+    simulation: SimulateResult | None = None,
 ) -> SceneManifest:
     scene = frame_ref.scene_id
 
     def key(name: str) -> str:
         return store.version_key(scene, version, name)
+
     by_key = {(r.object_index, r.seed): r for r in registered}
     objects: list[PlacedObject] = []
     files = {}
@@ -138,27 +145,13 @@ def _write_scene(
         )
         chosen_meshes.append((index, mask.prompt.text, mesh, best.pose.as_matrix()))
 
-    files["poses"] = store.put_json(
-        key("poses.json"),
-        {
-            "scene_id": scene,
-            "frame": "camera (OpenCV: x right, y down, z forward), metres; pose = object-to-camera",
-            "objects": [
-                {
-                    "index": placed.object_index,
-                    "prompt": placed.prompt.text,
-                    "mesh": key(f"objects/obj_{placed.object_index:03d}.ply"),
-                    "pose": [list(row) for row in placed.pose.matrix],
-                    "score": placed.hypotheses[0].score if placed.hypotheses else None,
-                }
-                for placed in objects
-            ],
-        },
-    )
+    files["poses"] = store.put_json(key("poses.json"), _poses_document(scene, objects, key))
     files["scene_glb"] = store.put_bytes(key("scene.glb"), scene_glb(chosen_meshes), "model/gltf-binary")
     files["preview"] = store.put_image(key("preview.png"), preview_image(store, frame_ref, chosen_meshes))
     if selection is not None and len(selection.samples) > 1 and objects:
         files.update(_write_samples(store, key, frame_ref, selection, by_key, objects, chosen_meshes))
+    simulated, metrics = _write_simulation(store, key, simulation)
+    files.update(simulated)
     return SceneManifest(
         scene_id=scene,
         version=version,
@@ -170,7 +163,50 @@ def _write_scene(
         files=files,
         timings=tuple(timings),
         message=message,
+        metrics=metrics,
     )
+
+
+def _poses_document(scene: str, objects: Sequence[PlacedObject], key) -> dict:
+    """``poses.json``: every placed object's prompt, mesh and object-to-camera pose."""
+    return {
+        "scene_id": scene,
+        "frame": "camera (OpenCV: x right, y down, z forward), metres; pose = object-to-camera",
+        "objects": [
+            {
+                "index": placed.object_index,
+                "prompt": placed.prompt.text,
+                "mesh": key(f"objects/obj_{placed.object_index:03d}.ply"),
+                "pose": [list(row) for row in placed.pose.matrix],
+                "score": placed.hypotheses[0].score if placed.hypotheses else None,
+            }
+            for placed in objects
+        ],
+    }
+
+
+def _write_simulation(store: ArtifactStore, key, simulation: SimulateResult | None) -> tuple[dict, dict]:
+    """The simulator files (``simulation/`` for the selected scene, ``samples/<k>/simulation/``
+    for each further sample; see docs/simulation.md) and the settle checks for the manifest's metrics."""
+    if simulation is None:
+        return {}, {}
+    files, metrics = {}, {}
+    for export in simulation.exports:
+        folder = "simulation" if export.sample is None else f"samples/{export.sample}/simulation"
+        for name, ref in export.files.items():
+            files[f"{folder}/{name}"] = store.put_bytes(key(f"{folder}/{name}"), store.get_bytes(ref), ref.media_type)
+        summary = {
+            **export.report.summary(),
+            "per_object": [
+                o.model_dump(include={"index", "displacement_m", "rotation_deg", "penetration_m", "settled"})
+                for o in export.report.objects
+            ],
+        }
+        if export.sample is None:
+            metrics["settle"] = summary
+        else:
+            metrics.setdefault("settle_samples", {})[str(export.sample)] = summary
+    return files, metrics
 
 
 def _write_samples(store, key, frame_ref, selection, by_key, objects, chosen_meshes) -> dict:

@@ -2,8 +2,9 @@
 
 The graph is the step table (``pipeline.steps.STEPS``) run in order: today enumerate → segment
 → per object × seed: inpaint → generate → scale → register → select (jointly across objects)
-→ export (scene files, then the manifest, last). A per-hypothesis row runs once per object of
-the segmentation and seed; a per-scene row after them receives every hypothesis's result.
+→ simulate (MJCF/URDF and the settle check) → export (scene files, then the manifest, last).
+A per-hypothesis row runs once per object of the segmentation and seed; a per-scene row after
+them receives every hypothesis's result.
 
 A frame's cost is bounded twice (``PipelineConfig.frame_budget_s`` and ``max_objects``): every
 step checks the frame's deadline before it computes (see ``pipeline.budget``), and a
@@ -99,15 +100,18 @@ def _reconstruct(
 
     if segmentation is None or hypotheses is None:
         raise RuntimeError("the step table has no per-hypothesis rows: nothing makes the scene's objects")
-    # The export reads three outputs by name: the segmentation, the registered hypotheses it
-    # places and the selection among them. Any other row only adds its work to the timings.
+    # The export reads its outputs by name: the segmentation, the registered hypotheses it
+    # places, the selection among them and the simulator files made of it (the simulate row).
+    # Any other row only adds its work to the timings.
     results = [executor.result(own["registered"]) for own in hypotheses]
     selection = executor.result(named["selection"])
+    simulation = executor.result(named["simulation"]) if "simulation" in named else None
     message = "" if segmentation.table_plane is not None else "no table plane found; reconstructed without table constraints"
     timings = _timings([executor.result(handle) for handle in submitted])
     with failing_as("export"):
         return export.commit_scene(
-            store, frame_ref, config, segmentation, results, selection, SceneStatus.COMPLETE, message, timings
+            store, frame_ref, config, segmentation, results, selection, SceneStatus.COMPLETE, message, timings,
+            simulation=simulation,
         )
 
 

@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import importlib
+import importlib.metadata
+
+from scenecomplete.errors import BackendUnavailable
 from scenecomplete.simulation.export import Exporter
 from scenecomplete.simulation.params import ExportParams
+from scenecomplete.stages.checks import Check, probe
 from scenecomplete.stages.registry import BackendConfig
+
+INSTALL = "pip install 'scenecomplete[simulation]' -c constraints.txt (scripts/setup.sh installs it)"
 
 
 class MujocoExportConfig(BackendConfig, ExportParams):
@@ -16,3 +23,19 @@ class MujocoExportConfig(BackendConfig, ExportParams):
 
     def build(self) -> Exporter:
         return Exporter(self)
+
+    def checks(self) -> list[Check]:
+        """MuJoCo, and the package of the chosen decomposition (none for one convex hull)."""
+        needed = ["mujoco", {"coacd": "coacd", "vhacd": "vhacdx"}.get(self.decomposition)]
+        return [probe("package", module, lambda module=module: _version(module)) for module in needed if module]
+
+
+def _version(module: str) -> str:
+    try:
+        importlib.import_module(module)
+    except ImportError as error:
+        raise BackendUnavailable(f"the simulate stage needs the {module!r} package ({error}); {INSTALL}") from error
+    try:
+        return importlib.metadata.version(module)
+    except importlib.metadata.PackageNotFoundError:
+        return "version unknown"

@@ -28,6 +28,9 @@ from tests.support.scenes import assert_consistent, killed_write, partial_files,
 
 THREE_BOXES = ((-0.15, 0.0), (0.0, 0.02), (0.15, -0.02))
 ONE_BOX = ((0.05, 0.0),)
+COMMIT_WRITES = 12
+"""A one-object commit's writes: mesh, poses, glb, preview, the simulator's seven files (scene.xml,
+table and object URDFs, visual and collision meshes, scene.json, settle.json), the manifest."""
 
 
 def _config(**replace) -> PipelineConfig:
@@ -85,7 +88,7 @@ def _writes_of_a_commit(template: Path, tmp_path: Path, monkeypatch) -> int:
     with monkeypatch.context() as patch:
         seen = _scene_writes(ArtifactStore, patch, fail_at=None, kill=False)
         _new_run(ArtifactStore(f"file://{root}"))
-    assert seen[-1].endswith("/manifest.json") and len(seen) == 5  # mesh, poses, glb, preview, manifest
+    assert seen[-1].endswith("/manifest.json") and len(seen) == COMMIT_WRITES
     return len(seen)
 
 
@@ -164,8 +167,8 @@ def test_a_full_disk_fails_the_commit_cleanly(monkeypatch):
     monkeypatch.setattr(FullMemoryFileSystem, "sizes", [])
     _new_run(ArtifactStore(f"fullmem://measure-{uuid.uuid4().hex}"))
     sizes = list(FullMemoryFileSystem.sizes)
-    assert len(sizes) == 5  # mesh, poses, glb, preview, manifest
-    for stop in range(5):  # the disk fills half-way through each of the commit's writes
+    assert len(sizes) == COMMIT_WRITES
+    for stop in range(COMMIT_WRITES):  # the disk fills half-way through each of the commit's writes
         store = ArtifactStore(f"fullmem://full-{uuid.uuid4().hex}")
         _new_run(store)
         old = _old_run(store)
@@ -217,9 +220,9 @@ def test_twenty_concurrent_commits_of_one_scene_are_consistent(template, tmp_pat
     captured = {}
     real = export.commit_scene
 
-    def capture(*args):
-        captured["args"] = args
-        return real(*args)
+    def capture(*args, **named):
+        captured["args"], captured["named"] = args, named
+        return real(*args, **named)
 
     with monkeypatch.context() as patch:
         patch.setattr(export, "commit_scene", capture)
@@ -241,7 +244,7 @@ def test_twenty_concurrent_commits_of_one_scene_are_consistent(template, tmp_pat
         try:
             go.wait()
             mine = ArtifactStore(f"file://{root}")  # each run has its own store object, as processes do
-            manifests.append(export.commit_scene(mine, frame_ref, config, segmentation, nudged(index), selection, status, f"run {index}", timings))
+            manifests.append(export.commit_scene(mine, frame_ref, config, segmentation, nudged(index), selection, status, f"run {index}", timings, **captured["named"]))
         except BaseException as error:  # noqa: BLE001 - reported below
             errors.append(error)
 
