@@ -97,7 +97,7 @@ class ClassicalGenerateConfig(BackendConfig):
 
     stage: ClassVar[str] = "generate"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "3"
+    version: ClassVar[str] = "4"
 
     families: tuple[str, ...] = Field(
         default=("auto", "extrusion", "runner_up", "symmetry", "revolution", "visual_hull"),
@@ -261,7 +261,7 @@ class ClassicalGenerator:
             table_plane=request.context.table_plane if self.config.table_margin is not None else None,
             table_margin=self.config.table_margin or 0.0,
         )
-        others = np.delete(masks, request.object_index, axis=0).any(axis=0) if len(masks) > 1 else None
+        others = np.asarray(np.delete(masks, request.object_index, axis=0).any(axis=0)) if len(masks) > 1 else None
         other_points, other_labels = None, None
         if others is not None:
             per_object = [

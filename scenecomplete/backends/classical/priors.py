@@ -7,9 +7,10 @@ quantities from explicit priors (:class:`HiddenPrior`), and every draw is carved
 observation (free space, floor, observed surface) in the generator's finishing step, so all of
 them agree with what was seen and differ only where nothing was.
 
-Seed 0 is the generator's best guess (the default family and the priors' modes: today's
-hypothesis); every later seed draws from the priors with its own random stream, so the K seeds
-of an object are K independent samples rather than a fixed list of alternatives.
+Seed 0 is the generator's best guess (the default family and growth: today's hypothesis); every
+later seed draws from the priors with its own random stream, odd seeds a hidden extent smaller
+than seed 0's and even seeds a larger one, so the K seeds of an object are K draws on both sides
+of the best guess rather than a fixed list of alternatives.
 """
 
 from __future__ import annotations
@@ -27,17 +28,20 @@ FAMILY_WEIGHTS: Mapping[str, float] = {
     "superquadric": 1.5,
     "revolution": 1.0,
     "shell": 1.0,
-    "visual_hull": 0.5,
+    "visual_hull": 0.25,
 }
-"""Prior weight of each family for seeds after the first (relative; the default family leads)."""
+"""Prior weight of each family for seeds after the first (relative; the default family leads).
+The visual hull fills the whole silhouette cone up to the thickness prior: on the development
+scenes its hypotheses held 4-36 times the true volume, so it is drawn rarely."""
 
-GROW_CHOICES = (0, 1, 2, 3)
-GROW_WEIGHTS = (0.2, 0.35, 0.3, 0.15)
-"""Voxels the hidden side grows by: the default (1) is the mode; the tail reaches farther."""
-GROW_BACK_RANGE = (-3, 4)
-"""Voxels a hidden back is extended by along the viewing ray (negative: peeled off it)."""
-REACH_SCALE_RANGE = (0.7, 2.5)
-"""Range of the log-uniform factor on the thickness prior's reach (how deep a thin part goes)."""
+SHRINK = {"grow": (0, 0), "grow_back": (-4, -1), "reach_scale": (0.6, 1.0)}
+GROW = {"grow": (1, 2), "grow_back": (0, 3), "reach_scale": (1.0, 2.0)}
+"""The two halves of the priors over the hidden extent, in voxels of growth (``grow``), voxels
+along the viewing ray (``grow_back``; negative: peeled off the back) and the factor on the
+thickness prior's reach (log-uniform). Odd seeds draw from the smaller half, even seeds from
+the larger, so any K seeds hold hypotheses on both sides of seed 0: on the development scenes
+seed 0 held 1.0-1.9 times the true volume of most objects, and every alternative drawn from one
+prior over both sides came out larger still."""
 ROUNDS = 3
 """Each family's alternatives (superquadric orientations, symmetry planes, wall thicknesses)."""
 
@@ -69,7 +73,8 @@ def draw_prior(
 
     Args:
         seed: the hypothesis's seed; 0 is the default hypothesis (``families[0]``, ``grow``,
-            ``grow_back``, the prior's own reach).
+            ``grow_back``, the prior's own reach); odd seeds draw a smaller hidden extent, even
+            seeds a larger one (:data:`SHRINK`, :data:`GROW`).
         families: the families to draw from, the default first.
         grow, grow_back: the defaults of seed 0.
         weights: relative prior weight of each family (default: :data:`FAMILY_WEIGHTS`).
@@ -82,8 +87,8 @@ def draw_prior(
     p = np.asarray(weights, dtype=np.float64)
     family = families[int(rng.choice(len(families), p=p / p.sum()))]
     round_ = int(rng.integers(ROUNDS))
-    grown = int(rng.choice(GROW_CHOICES, p=GROW_WEIGHTS))
-    back = int(rng.integers(GROW_BACK_RANGE[0], GROW_BACK_RANGE[1] + 1))
-    low, high = np.log(REACH_SCALE_RANGE)
-    reach = float(np.exp(rng.uniform(low, high)))
-    return HiddenPrior(family, round_, grown, back, reach)
+    half = SHRINK if seed % 2 else GROW
+    grown = int(rng.integers(half["grow"][0], half["grow"][1] + 1))
+    back = int(rng.integers(half["grow_back"][0], half["grow_back"][1] + 1))
+    low, high = np.log(half["reach_scale"])
+    return HiddenPrior(family, round_, grown, back, float(np.exp(rng.uniform(low, high))))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from scenecomplete.backends.classical.generate import ClassicalGenerateConfig
-from scenecomplete.backends.classical.priors import GROW_BACK_RANGE, REACH_SCALE_RANGE, draw_prior
+from scenecomplete.backends.classical.priors import GROW, SHRINK, draw_prior
 from scenecomplete.evaluation import free_space_mask
 from tests.backends.classical.test_generate import BOX, box_scene, generator, occupied, request_for  # noqa: F401
 
@@ -18,14 +18,17 @@ def test_seed0_is_the_default_hypothesis():
     assert (prior.family, prior.round, prior.grow, prior.grow_back, prior.reach_scale) == ("auto", 0, 1, 0, 1.0)
 
 
-def test_later_seeds_draw_every_prior_within_its_range():
-    priors = [draw_prior(seed, FAMILIES, grow=1, grow_back=0) for seed in range(1, 81)]
-    assert {p.family for p in priors} == set(FAMILIES)
-    assert len({p.round for p in priors}) == 3
-    assert {p.grow_back for p in priors} == set(range(GROW_BACK_RANGE[0], GROW_BACK_RANGE[1] + 1))
-    scales = np.array([p.reach_scale for p in priors])
-    assert REACH_SCALE_RANGE[0] <= scales.min() < 1.0 < 1.5 < scales.max() <= REACH_SCALE_RANGE[1]
-    assert priors == [draw_prior(seed, FAMILIES, grow=1, grow_back=0) for seed in range(1, 81)]
+def test_later_seeds_draw_every_prior_on_both_sides_of_seed0():
+    priors = {seed: draw_prior(seed, FAMILIES, grow=1, grow_back=0) for seed in range(1, 81)}
+    assert {p.family for p in priors.values()} == set(FAMILIES)
+    assert len({p.round for p in priors.values()}) == 3
+    for seed, prior in priors.items():
+        half = SHRINK if seed % 2 else GROW
+        assert half["grow"][0] <= prior.grow <= half["grow"][1]
+        assert half["grow_back"][0] <= prior.grow_back <= half["grow_back"][1]
+        assert half["reach_scale"][0] <= prior.reach_scale <= half["reach_scale"][1]
+    assert {p.grow_back for p in priors.values()} == set(range(SHRINK["grow_back"][0], GROW["grow_back"][1] + 1))
+    assert priors == {seed: draw_prior(seed, FAMILIES, grow=1, grow_back=0) for seed in range(1, 81)}
 
 
 def test_family_weights_choose_what_later_seeds_draw():
