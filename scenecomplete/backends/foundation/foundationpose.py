@@ -143,7 +143,7 @@ class FoundationPoseConfig(TorchBackendConfig):
 
     def repo_path(self) -> Path:
         """The clone, checked for the code files and the weights this adapter uses."""
-        markers = ("estimater.py", "Utils.py")
+        markers: tuple[str, ...] = ("estimater.py", "Utils.py")
         markers += tuple(f"weights/{run}/{name}" for run in (REFINER_RUN, SCORER_RUN) for name in ("config.yml", "model_best.pth"))
         return find_local_dir(
             self.repo_dir,
@@ -243,7 +243,8 @@ def preserved_global_rng() -> Iterator[None]:
             torch.random.set_rng_state(torch_state)
             if cuda_states is not None:
                 torch.cuda.set_rng_state_all(cuda_states)
-            torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = cudnn
+            if cudnn is not None:  # saved together with torch's state
+                torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = cudnn
 
 
 # ---------------------------------------------------------------------------- backend

@@ -176,7 +176,7 @@ class GroundedSam2Segmenter:
             model = GroundingDinoForObjectDetection.from_pretrained(path, dtype=self.dtype, local_files_only=True)
         except (OSError, ValueError) as error:
             raise BackendUnavailable(f"Grounding DINO weights in {path} could not be loaded: {error}") from error
-        return processor, model.to(self.device).eval()
+        return processor, model.to(self.device).eval()  # type: ignore[arg-type]  # transformers types to() as taking a model
 
     def _load_sam2(self) -> tuple[Any, torch.Tensor, torch.Tensor]:
         import torch
@@ -190,7 +190,7 @@ class GroundedSam2Segmenter:
         mean, std = image_normalisation(path)
         shape = (1, 3, 1, 1)
         return (
-            model.to(self.device).eval(),
+            model.to(self.device).eval(),  # type: ignore[arg-type]  # transformers types to() as taking a model
             torch.tensor(mean, dtype=self.dtype, device=self.device).view(shape),
             torch.tensor(std, dtype=self.dtype, device=self.device).view(shape),
         )

@@ -269,7 +269,7 @@ class InstantMeshConfig(ImageTo3DConfig):
         spec = self.weights[field]
         if field == "ckpt_dir":
             fetched = Path(os.environ.get(WEIGHTS_ROOT_ENV) or "/nonexistent").expanduser() / spec.folder  # `models fetch`'s
-            value = self.ckpt_dir or str(fetched if fetched.is_dir() else self.repo_path() / "ckpts")
+            value: str | None = self.ckpt_dir or str(fetched if fetched.is_dir() else self.repo_path() / "ckpts")
             markers: tuple[str, ...] = ("diffusion_pytorch_model.bin", f"{self.model.replace('-', '_')}.ckpt")
             how = INSTANTMESH_CKPTS.format(ckpt=self.model.replace("-", "_"))
         elif field == "zero123plus_dir":

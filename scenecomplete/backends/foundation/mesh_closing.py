@@ -15,6 +15,7 @@ import logging
 
 import numpy as np
 import trimesh
+from trimesh.visual import ColorVisuals, TextureVisuals
 
 from scenecomplete.errors import SceneCompleteError
 from scenecomplete.geometry.repair import close_holes, is_closed, manifold_union, outward
@@ -42,10 +43,12 @@ def _clean(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 
 def _vertex_colours(mesh: trimesh.Trimesh) -> np.ndarray | None:
-    if getattr(mesh.visual, "kind", None) == "vertex":
-        return np.asarray(mesh.visual.vertex_colors)
-    if getattr(mesh.visual, "kind", None) in ("face", "texture"):
-        return np.asarray(mesh.visual.to_color().vertex_colors)
+    visual = mesh.visual
+    # Face colours are ColorVisuals too, which give per-vertex colours themselves (no to_color).
+    if isinstance(visual, ColorVisuals) and visual.kind in ("vertex", "face"):
+        return np.asarray(visual.vertex_colors)
+    if isinstance(visual, TextureVisuals) and visual.kind == "texture":
+        return np.asarray(visual.to_color().vertex_colors)
     return None
 
 
@@ -144,6 +147,7 @@ def make_watertight(
         except ValueError as error:
             log.debug("manifold3d union failed (%s); trying the generic repairs", error)
     candidate = trimesh.util.concatenate(kept) if len(kept) > 1 else kept[0]
+    assert isinstance(candidate, trimesh.Trimesh)  # meshes concatenate to a mesh (typed as any Geometry)
     try:
         closed = outward(close_holes(candidate))
         if is_closed(closed) and len(closed.split(only_watertight=False)) == 1:

@@ -487,7 +487,7 @@ def _downscale(rgb: np.ndarray, max_side: int | None) -> np.ndarray:
     return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
 
 
-def _unknown_host(error: BaseException) -> bool:
+def _unknown_host(error: BaseException | None) -> bool:
     """Whether a connection failed because the host name does not exist (EAI_NONAME), anywhere in its causes.
 
     "Temporary failure in name resolution" (EAI_AGAIN) is left to the retries: a DNS server that

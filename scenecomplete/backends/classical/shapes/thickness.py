@@ -128,8 +128,7 @@ def beyond_reach(
     limit = reach.ravel()[pixels]
     far = np.zeros(len(voxel_pixels), bool)
     far[inside] = (seen > 0) & np.isfinite(limit) & (voxel_depth[inside] - seen > limit)
-    far = far.reshape(observed.shape)
-    return far & ~_below_seen(observed)
+    return far.reshape(observed.shape) & ~_below_seen(observed)
 
 
 def reach_ratio(
@@ -150,9 +149,9 @@ def reach_ratio(
     limited = (seen > 0) & np.isfinite(limit) & (limit > 0)
     behind = np.where(limited, voxel_depth[inside] - seen, 0.0)
     ratio[inside] = np.where(limited, behind / np.where(limited, limit, 1.0), 0.0)
-    ratio = ratio.reshape(observed.shape)
-    ratio[_below_seen(observed)] = 0.0
-    return ratio
+    ratio_grid = ratio.reshape(observed.shape)
+    ratio_grid[_below_seen(observed)] = 0.0
+    return ratio_grid
 
 
 def _below_seen(observed: np.ndarray) -> np.ndarray:

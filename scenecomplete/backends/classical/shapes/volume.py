@@ -41,7 +41,7 @@ class VoxelGrid:
 
     def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Voxel-centre coordinates along x, y and z, ``(nx,)``, ``(ny,)``, ``(nz,)``."""
-        return tuple(self.origin[i] + self.voxel * np.arange(self.shape[i]) for i in range(3))  # type: ignore[return-value]
+        return tuple(self.origin[i] + self.voxel * np.arange(self.shape[i]) for i in range(3))
 
     def centers(self) -> np.ndarray:
         """``(nx, ny, nz, 3)`` voxel centres in frame coordinates."""
