@@ -43,11 +43,11 @@ def bridge_occlusions(
         / np.maximum(area, 1)[:, None]
     )
     boxes = ndimage.find_objects(labels)
-    touching = set()
+    touching: set[tuple[int, int]] = set()
     for first, second in ((np.s_[:, :-1], np.s_[:, 1:]), (np.s_[:-1, :], np.s_[1:, :])):
         la, lb = labels[first], labels[second]
         across = (la != lb) & (la > 0) & (lb > 0)
-        touching.update(zip(np.minimum(la[across], lb[across]).tolist(), np.maximum(la[across], lb[across]).tolist()))
+        touching.update(zip(np.minimum(la[across], lb[across]).tolist(), np.maximum(la[across], lb[across]).tolist(), strict=True))
 
     joined = UnionFind(count + 1)
     for a in range(1, count + 1):

@@ -163,7 +163,7 @@ def shape_name(points: np.ndarray, normals: np.ndarray, plane: np.ndarray | None
         _, radius, rms = fit_circle(across)
         if 0 < radius <= 0.8 * max(extent[1], extent[2]) and extent[0] > 1.3 * 2 * radius:
             fits["cylinder"] = min(fits.get("cylinder", np.inf), rms / radius)
-    name = min(fits, key=fits.get) if fits else None
+    name = min(fits, key=fits.__getitem__) if fits else None
     if name is not None and fits[name] < 0.12:
         return name, extent
     # No primitive fits well (a leaning or partly hidden object): normals that all lie near one

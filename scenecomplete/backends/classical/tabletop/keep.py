@@ -47,7 +47,7 @@ def drop_weak_regions(
         # Cut by the image's edge, a region is often what lies around the workspace: the
         # benches around a mat, a shelf or wall behind the table, a robot's gripper.
         at_edge = np.bincount(labels.ravel(), weights=image_edge.ravel().astype(np.float64), minlength=count + 1) > 0
-        for label in np.nonzero(keep & at_edge)[0]:
+        for label in np.nonzero(keep & at_edge)[0].tolist():
             standing = height[(labels == label) & (height > params.min_height)]
             top = np.percentile(standing, 95) if standing.size else 0.0
             if top < 2 * params.min_object_height:  # flat: the table's own texture, a bench

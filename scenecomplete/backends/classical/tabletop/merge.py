@@ -7,13 +7,14 @@ import heapq
 
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import ndimage
 
 from scenecomplete.backends.classical.tabletop.params import TabletopParams
 from scenecomplete.geometry.union_find import UnionFind
 
 
-def colour_distance(rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
+def colour_distance(rgb_a: ArrayLike, rgb_b: ArrayLike) -> np.ndarray:
     """Distance between ``(..., 3)`` RGB colours (0-255, e.g. region means) that tolerates
     shading: the chromaticity ``rgb / (r + g + b)`` difference (x100) plus a small
     log-intensity term, so a box's lit and shaded faces are close while a black and a white
@@ -154,7 +155,7 @@ def _boundaries(
     low_front = np.bincount(inverse, weights=np.concatenate(n_low_front).astype(np.float64))
     high_front = np.bincount(inverse, weights=np.concatenate(n_high_front).astype(np.float64))
     adjacency: dict[int, dict[int, np.ndarray]] = {}
-    for code, stats in zip(unique.tolist(), np.stack([totals, jumps, geometric, low_front, high_front], axis=1)):
+    for code, stats in zip(unique.tolist(), np.stack([totals, jumps, geometric, low_front, high_front], axis=1), strict=True):
         a, b = divmod(code, count + 1)
         adjacency.setdefault(a, {})[b] = stats
         adjacency.setdefault(b, {})[a] = stats[[0, 1, 2, 4, 3]]

@@ -142,7 +142,7 @@ def foreground_on_table(
     # fork, a lid) barely rise above the depth noise; it is their colour that tells them.
     lab = cv2.cvtColor(rgb_blur.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
     rising = (valid & (height > min_height) & (height < params.max_height)).astype(np.uint8)
-    near = cv2.dilate(rising, np.ones((31, 31), np.uint8)) & ~cv2.dilate(rising, np.ones((7, 7), np.uint8))
+    near = cv2.dilate(rising, np.ones((31, 31), np.uint8)) & ~cv2.dilate(rising, np.ones((7, 7), np.uint8))  # type: ignore[operator,misc]  # cv2 types a dilated uint8 image as integer or floating
     around = at_table & near.astype(bool)
     colour_distance_sq = _table_colour_distance(lab, around if around.sum() >= 500 else at_table)
     # No model of the table's colour (too few table pixels): nothing is told from it by colour.
