@@ -361,7 +361,7 @@ def shade(
     textures = list(object_textures) if object_textures is not None else [None] * len(object_colours)
     if len(textures) != len(object_colours):
         raise ValueError(f"{len(textures)} textures for {len(object_colours)} objects")
-    for index, (colour, texture) in enumerate(zip(object_colours, textures)):
+    for index, (colour, texture) in enumerate(zip(object_colours, textures, strict=True)):
         where = hits.instance == index
         if not where.any():
             continue

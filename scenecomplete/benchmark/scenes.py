@@ -349,7 +349,7 @@ def generate_scene(
         # Its own generator per object: the flat colours and the table above do not move.
         textures = [
             printed_texture(object_body(name).mesh.bounds, transform, PALETTE[colour], np.random.default_rng([seed, 6, index]))
-            for index, ((name, transform, _), colour) in enumerate(zip(placements, colours))
+            for index, ((name, transform, _), colour) in enumerate(zip(placements, colours, strict=True))
         ]
     view = render_scene(
         raycaster,
@@ -385,7 +385,7 @@ def generate_scene(
             amodal_mask=view.amodal_masks[index],
             visible_fraction=float(view.visible_fractions[index]),
         )
-        for index, ((name, transform, supported_by), colour) in enumerate(zip(placements, colours))
+        for index, ((name, transform, supported_by), colour) in enumerate(zip(placements, colours, strict=True))
     )
     for array in (rgb, depth, view.depth, view.normals, view.instance, view.visible_masks, view.amodal_masks):
         array.setflags(write=False)  # ground truth is shared by reference; nobody edits it

@@ -185,7 +185,8 @@ def sample_antipodal_grasps(
         *(
             np.concatenate(a)
             for a in zip(
-                *((f.centres, f.rotations, f.openings, f.depths, f.contacts, f.object_index) for f in found)
+                *((f.centres, f.rotations, f.openings, f.depths, f.contacts, f.object_index) for f in found),
+                strict=True,
             )
         )
     )
@@ -264,7 +265,7 @@ def _antipodal_batch(
         )
     if not out:
         return Grasps.empty()
-    idx, centre, rot, opening, dep, contacts = (np.concatenate(a) for a in zip(*out))
+    idx, centre, rot, opening, dep, contacts = (np.concatenate(a) for a in zip(*out, strict=True))
     order = np.argsort(idx, kind="stable")  # back to draw order
     return Grasps(centre[order], rot[order], opening[order], dep[order], contacts[order], obj[idx[order]])
 

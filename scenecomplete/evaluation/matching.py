@@ -74,7 +74,7 @@ def _assign(score: np.ndarray, valid: np.ndarray, maximise: bool, method: str) -
         big = (np.abs(finite).max() + 1.0) * (n_gt + n_rec + 1)
         cost = np.where(valid, -score if maximise else score, big)
         rows, cols = linear_sum_assignment(cost)
-        for i, j in zip(rows, cols):
+        for i, j in zip(rows, cols, strict=True):
             if valid[i, j]:
                 pairs.append((int(i), int(j)))
                 scores.append(float(score[i, j]))

@@ -158,7 +158,7 @@ def object_clouds(meshes: Sequence[trimesh.Trimesh], n_points: int, rng: RngLike
     """One ``(n_points, 3)`` surface sample per mesh, each from its own child stream of ``rng``."""
     ms = as_meshes(meshes, "meshes", allow_empty=True)
     rngs = as_rng(rng).spawn(len(ms)) if ms else []
-    return [sample_surface([m], n_points, r).points for m, r in zip(ms, rngs)]
+    return [sample_surface([m], n_points, r).points for m, r in zip(ms, rngs, strict=True)]
 
 
 @dataclass(frozen=True)

@@ -266,5 +266,5 @@ def per_object_iou(
             n_samples,
             r,
         )
-        for (i, j), r in zip(pairs, rngs)
+        for (i, j), r in zip(pairs, rngs, strict=True)
     ]

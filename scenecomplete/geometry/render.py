@@ -103,7 +103,7 @@ def render_meshes(
         raise ValueError(f"{len(meshes)} meshes but {len(camera_from_meshes)} transforms")
     scene = o3d.t.geometry.RaycastingScene()
     placed = []
-    for mesh, transform in zip(meshes, camera_from_meshes):
+    for mesh, transform in zip(meshes, camera_from_meshes, strict=True):
         transform = _check_transform(transform)
         vertices = np.asarray(mesh.vertices, dtype=np.float64) @ transform[:3, :3].T + transform[:3, 3]
         _add_triangles(scene, vertices, mesh.faces)

@@ -98,7 +98,7 @@ def test_appearance_changes_colours_only(pairs):
         assert np.array_equal(flat.camera_to_world, printed.camera_to_world)
         background = flat.instance < 0
         assert np.array_equal(flat.rgb[background], printed.rgb[background])
-        for a, b in zip(flat.objects, printed.objects):
+        for a, b in zip(flat.objects, printed.objects, strict=True):
             assert a.name == b.name and a.colour_name == b.colour_name
             assert np.array_equal(a.visible_mask, b.visible_mask)
             assert np.array_equal(a.amodal_mask, b.amodal_mask)

@@ -65,7 +65,7 @@ def test_generation_is_deterministic(scenes):
     again = generate_scene(1, n_objects=3, resolution=RESOLUTION)
     first = scenes[1]
     assert [o.name for o in again.objects] == [o.name for o in first.objects]
-    for a, b in zip(again.objects, first.objects):
+    for a, b in zip(again.objects, first.objects, strict=True):
         assert np.array_equal(a.object_to_world, b.object_to_world)
         assert a.colour_name == b.colour_name
         assert np.array_equal(a.amodal_mask, b.amodal_mask)
@@ -90,7 +90,7 @@ def test_object_count_and_metadata(scenes):
 def test_objects_rest_on_the_table_or_on_each_other(scenes):
     for scene in scenes.values():
         meshes = [o.mesh_in_world() for o in scene.objects]
-        for index, (obj, mesh) in enumerate(zip(scene.objects, meshes)):
+        for index, (obj, mesh) in enumerate(zip(scene.objects, meshes, strict=True)):
             lowest = float(mesh.bounds[0][2])
             assert lowest > -0.001, f"{obj.name} sinks into the table"
             assert obj.supported_by, f"{obj.name} floats"
@@ -212,7 +212,7 @@ def test_to_sample_gives_a_frame_and_ground_truth(scenes):
     assert np.array_equal(sample.frame.depth, scene.depth)
     assert sample.ground_truth is not None
     assert np.allclose(sample.ground_truth.table_plane, scene.table_plane_camera)
-    for truth, obj in zip(sample.ground_truth.objects, scene.objects):
+    for truth, obj in zip(sample.ground_truth.objects, scene.objects, strict=True):
         assert truth.name == obj.name and truth.object_id == obj.obj_id
         mesh = object_mesh_in_camera(truth)
         assert mesh.is_watertight
@@ -235,7 +235,7 @@ def test_bop_round_trip(tmp_path):
         truth = sample.ground_truth
         assert truth is not None and len(truth.objects) == len(scene.objects)
         assert np.allclose(truth.table_plane, scene.table_plane_camera, atol=1e-6)
-        for read, obj in zip(truth.objects, scene.objects):
+        for read, obj in zip(truth.objects, scene.objects, strict=True):
             assert read.object_id == obj.obj_id and read.name == obj.name
             assert np.allclose(read.pose.as_matrix(), obj.pose.as_matrix(), atol=1e-6)
             assert np.array_equal(read.visible_mask, obj.visible_mask)

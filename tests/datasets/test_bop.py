@@ -116,14 +116,14 @@ class TestReaderNumbers:
 
     def test_poses_translation_in_metres(self, bop_root, frame):
         objects = BopReader(str(bop_root)).read(FRAME_ID).ground_truth.objects
-        for loaded, expected in zip(objects, frame.objects):
+        for loaded, expected in zip(objects, frame.objects, strict=True):
             np.testing.assert_allclose(loaded.pose.as_matrix(), expected.pose_matrix, atol=1e-9)
 
     def test_intrinsics_rgb_and_masks(self, bop_root, frame):
         sample = BopReader(str(bop_root)).read(FRAME_ID)
         np.testing.assert_allclose(sample.frame.intrinsics.matrix, frame.K)
         np.testing.assert_array_equal(sample.frame.rgb, frame.rgb)
-        for loaded, expected in zip(sample.ground_truth.objects, frame.objects):
+        for loaded, expected in zip(sample.ground_truth.objects, frame.objects, strict=True):
             np.testing.assert_array_equal(loaded.amodal_mask, expected.amodal)
             np.testing.assert_array_equal(loaded.visible_mask, expected.visible)
 
@@ -142,7 +142,7 @@ class TestReaderNumbers:
         else:
             files.json(path, {"3": [{"px_count_all": 1}, {}]})
         objects = BopReader(str(bop_root)).read(FRAME_ID).ground_truth.objects
-        for loaded, expected in zip(objects, frame.objects):
+        for loaded, expected in zip(objects, frame.objects, strict=True):
             assert loaded.visible_fraction == pytest.approx(expected.visible.sum() / expected.amodal.sum())
         assert objects[0].visible_fraction < 1.0 and objects[1].visible_fraction == 1.0
 
@@ -431,7 +431,7 @@ class TestWriterNumbers:
         assert np.array_equal(sample.frame.depth == 0, frame.depth_mm == 0)
         np.testing.assert_allclose(sample.frame.intrinsics.matrix, frame.K)
         np.testing.assert_array_equal(sample.frame.rgb, frame.rgb)
-        for loaded, expected in zip(sample.ground_truth.objects, frame.objects):
+        for loaded, expected in zip(sample.ground_truth.objects, frame.objects, strict=True):
             assert loaded.object_id == expected.obj_id
             np.testing.assert_allclose(loaded.pose.as_matrix(), expected.pose_matrix, atol=1e-12)
             np.testing.assert_array_equal(loaded.visible_mask, expected.visible)

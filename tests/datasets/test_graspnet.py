@@ -92,7 +92,7 @@ class TestNumbers:
         sample = GraspNetReader(str(graspnet_root)).read(FRAME_ID)
         np.testing.assert_allclose(sample.frame.intrinsics.matrix, frame.K)
         np.testing.assert_array_equal(sample.frame.rgb, frame.rgb)
-        for loaded, expected in zip(sample.ground_truth.objects, frame.objects):
+        for loaded, expected in zip(sample.ground_truth.objects, frame.objects, strict=True):
             np.testing.assert_allclose(loaded.pose.as_matrix(), expected.pose_matrix, atol=1e-9)
             np.testing.assert_array_equal(loaded.visible_mask, expected.visible)
             assert loaded.visible_mask.dtype == bool

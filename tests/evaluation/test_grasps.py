@@ -50,7 +50,7 @@ def test_grasps_on_a_box_are_antipodal():
     g = sample_antipodal_grasps([box], None, config=GraspSamplerConfig(n_grasps=40, friction_coef=mu), rng=0)
     assert len(g) == 40
     half = size / 2
-    for c, rot, opening in zip(g.contacts, g.rotations, g.openings):
+    for c, rot, opening in zip(g.contacts, g.rotations, g.openings, strict=True):
         on = np.isclose(np.abs(c), half, atol=1e-6)  # (2, 3): which face each contact is on
         assert on.any(axis=1).all()
         k = int(np.flatnonzero(on[0])[0])

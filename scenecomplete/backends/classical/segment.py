@@ -80,13 +80,13 @@ class ClassicalSegmenter:
                 prompt=prompts[index] if index is not None else ObjectPrompt(text=obj.name, score=round(obj.score, 4)),
                 score=obj.score,
             )
-            for obj, index in zip(analysis.objects, assigned)
+            for obj, index in zip(analysis.objects, assigned, strict=True)
         ]
         segments = select_non_overlapping(
             candidates, duplicate_iou=self.config.duplicate_iou, min_area=self.config.min_area
         )
 
-        named = [obj.name for obj, index in zip(analysis.objects, assigned) if index is None]
+        named = [obj.name for obj, index in zip(analysis.objects, assigned, strict=True) if index is None]
         unused = [p.text for index, p in enumerate(prompts) if index not in assigned]
         if prompts and named:
             notes.append(f"{len(named)} object(s) fit no prompt and keep a generated name: {_quote(named)}")
@@ -189,7 +189,7 @@ def assign_prompts(objects: Sequence[TabletopObject], prompts: Sequence[ObjectPr
         return assigned
     similarity = np.array([[prompt_similarity(p.text, obj) for p in prompts] for obj in objects])
     rows, cols = linear_sum_assignment(similarity, maximize=True)
-    for row, col in zip(rows, cols):
+    for row, col in zip(rows, cols, strict=True):
         if similarity[row, col] > 0:
             assigned[row] = int(col)
     return assigned

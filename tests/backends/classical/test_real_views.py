@@ -100,7 +100,7 @@ def test_a_workspace_box_makes_what_lies_outside_it_background():
     inside = points[(scene.masks[0] | scene.masks[1]) & scene.frame.valid_depth]
     low, high = inside.min(axis=0) - 0.05, inside.max(axis=0) + 0.05
     low[2], high[2] = 0.0, 2.0  # the whole depth range: the table behind the objects too
-    box = tuple(float(v) for pair in zip(low, high) for v in pair)
+    box = tuple(float(v) for pair in zip(low, high, strict=True) for v in pair)
     analysis = analyze_tabletop(scene.frame, TabletopParams(workspace_box=box))
     assert analysis.table_plane is not None
     assert len(analysis.objects) == 2

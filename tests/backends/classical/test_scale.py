@@ -51,7 +51,7 @@ def scene():
     in_camera = [m.copy().apply_transform(camera_from_world) for m in objects]
     colours = [(200, 40, 40), (40, 80, 200), (150, 120, 90)]
     placed = in_camera + [table.copy().apply_transform(camera_from_world)]
-    for mesh, colour in zip(placed, colours):
+    for mesh, colour in zip(placed, colours, strict=True):
         mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile([*colour, 255], (len(mesh.vertices), 1)))
     view = render_meshes(placed, CAMERA)
     noisy = view.depth + rng.normal(0.0, 0.0015, view.depth.shape)

@@ -70,7 +70,7 @@ def fit_revolution(observation: Observation, *, radius_scale: float = 1.0, max_p
     # Spread band radii to grid layers; fill gaps from the nearest band above, stop at the top.
     radii = np.zeros(len(zs))
     band_of_layer = np.floor((zs - zs[0]) / (grid.voxel * band) + 0.5).astype(int)
-    radius_by_band = dict(zip(used.tolist(), band_radii.tolist()))
+    radius_by_band = dict(zip(used.tolist(), band_radii.tolist(), strict=True))
     top = points[:, 2].max()
     current = 0.0
     for k in range(len(zs) - 1, -1, -1):
