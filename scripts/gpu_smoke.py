@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import json
 import logging
 import sys
 import tempfile
@@ -46,261 +47,15 @@ from typing import Any
 
 import numpy as np
 
+from scenecomplete.backends.foundation.stand_ins import (  # noqa: F401 - re-exported: tests build their models here
+    byte_level_clip_tokenizer,
+    random_dinov2,
+    random_grounding_dino,
+    random_inpainting_pipeline,
+    random_sam2,
+)
+
 log = logging.getLogger("gpu_smoke")
-
-# ---------------------------------------------------------------------------- random models
-
-
-@contextlib.contextmanager
-def _seeded(seed: int) -> Iterator[None]:
-    """Deterministic weight initialisation without leaving the process's generators changed."""
-    import torch
-
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        yield
-
-
-def byte_level_clip_tokenizer(max_length: int = 77) -> Any:
-    """A CLIP tokenizer whose vocabulary is the 256 byte symbols (each also as a word end) plus
-    the start/end tokens: 514 ids, no merges. It tokenizes any text, so a random text encoder can
-    be driven without downloading CLIP's 49k-token vocabulary."""
-    from transformers import CLIPTokenizer
-    from transformers.convert_slow_tokenizer import bytes_to_unicode
-
-    symbols = list(bytes_to_unicode().values())
-    vocab = {symbol: i for i, symbol in enumerate(symbols)}
-    vocab.update({symbol + "</w>": len(symbols) + i for i, symbol in enumerate(symbols)})
-    vocab["<|startoftext|>"] = len(vocab)
-    vocab["<|endoftext|>"] = len(vocab)
-    return CLIPTokenizer(vocab=vocab, merges=[], model_max_length=max_length)
-
-
-def random_inpainting_pipeline(out: str | Path, *, tiny: bool, seed: int = 0, half: bool = False) -> Path:
-    """Write a randomly initialised ``StableDiffusionInpaintPipeline`` folder to ``out``.
-
-    Args:
-        out: target folder (created).
-        tiny: a few-thousand-parameter model (UNet 8/16 channels, 2x VAE) for CPU tests; else the
-            Stable Diffusion 2 inpainting architecture (UNet 320-1280 channels with 9 input
-            channels, OpenCLIP ViT-H text encoder of 23 layers, 8x VAE).
-        seed: weight initialisation seed.
-        half: save in float16 (halves the disk and load time of the full-size model).
-
-    Returns:
-        ``out`` as a Path; it loads with ``AutoPipelineForInpainting.from_pretrained``.
-    """
-    import torch
-    from diffusers import (
-        AutoencoderKL,
-        DDIMScheduler,
-        StableDiffusionInpaintPipeline,
-        UNet2DConditionModel,
-    )
-    from transformers import CLIPTextConfig, CLIPTextModel
-
-    tokenizer = byte_level_clip_tokenizer(77)
-    with _seeded(seed):
-        if tiny:
-            unet = UNet2DConditionModel(
-                sample_size=16,
-                in_channels=9,
-                out_channels=4,
-                block_out_channels=(8, 16),
-                layers_per_block=1,
-                down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
-                up_block_types=("CrossAttnUpBlock2D", "UpBlock2D"),
-                cross_attention_dim=16,
-                attention_head_dim=2,
-                norm_num_groups=4,
-            )
-            vae = AutoencoderKL(
-                in_channels=3,
-                out_channels=3,
-                block_out_channels=(8, 16),
-                down_block_types=("DownEncoderBlock2D",) * 2,
-                up_block_types=("UpDecoderBlock2D",) * 2,
-                latent_channels=4,
-                norm_num_groups=4,
-                sample_size=32,
-            )
-            text = CLIPTextConfig(
-                hidden_size=16, intermediate_size=32, num_attention_heads=2, num_hidden_layers=1, projection_dim=16
-            )
-        else:
-            # stabilityai/stable-diffusion-2-inpainting's published configs.
-            unet = UNet2DConditionModel(
-                sample_size=64,
-                in_channels=9,
-                out_channels=4,
-                block_out_channels=(320, 640, 1280, 1280),
-                layers_per_block=2,
-                down_block_types=("CrossAttnDownBlock2D",) * 3 + ("DownBlock2D",),
-                up_block_types=("UpBlock2D",) + ("CrossAttnUpBlock2D",) * 3,
-                cross_attention_dim=1024,
-                attention_head_dim=(5, 10, 20, 20),
-                use_linear_projection=True,
-            )
-            vae = AutoencoderKL(
-                in_channels=3,
-                out_channels=3,
-                block_out_channels=(128, 256, 512, 512),
-                layers_per_block=2,
-                down_block_types=("DownEncoderBlock2D",) * 4,
-                up_block_types=("UpDecoderBlock2D",) * 4,
-                latent_channels=4,
-                sample_size=512,
-            )
-            text = CLIPTextConfig(
-                hidden_size=1024,
-                intermediate_size=4096,
-                num_attention_heads=16,
-                num_hidden_layers=23,
-                projection_dim=512,
-                hidden_act="gelu",
-                max_position_embeddings=77,
-                vocab_size=49408,
-            )
-        text.vocab_size = max(text.vocab_size, len(tokenizer))
-        text.max_position_embeddings = max(text.max_position_embeddings, tokenizer.model_max_length)
-        text.bos_token_id, text.eos_token_id = tokenizer.bos_token_id, tokenizer.eos_token_id
-        text.pad_token_id = tokenizer.pad_token_id
-        text_encoder = CLIPTextModel(text)
-    scheduler = DDIMScheduler(
-        beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear", clip_sample=False, steps_offset=1
-    )
-    pipe = StableDiffusionInpaintPipeline(
-        vae=vae,
-        text_encoder=text_encoder,
-        tokenizer=tokenizer,
-        unet=unet,
-        scheduler=scheduler,
-        safety_checker=None,
-        feature_extractor=None,
-        requires_safety_checker=False,
-    )
-    if half:
-        pipe = pipe.to(torch.float16)
-    out = Path(out)
-    pipe.save_pretrained(out, safe_serialization=True)
-    return out
-
-
-_BERT_WORDS = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ".", "?", "a", "red", "blue", "green", "box", "mug", "object"]
-
-
-def _save_random(model_class: Any, config: Any, path: Path, seed: int, half: bool) -> None:
-    import torch
-
-    with _seeded(seed):
-        model = model_class(config)
-    if half:
-        model = model.to(torch.float16)
-    model.save_pretrained(path)
-
-
-def random_grounding_dino(out: str | Path, *, tiny: bool, seed: int = 1, half: bool = False) -> Path:
-    """A randomly initialised Grounding DINO folder (model and processor).
-
-    Full size is grounding-dino-tiny's architecture (transformers' ``GroundingDinoConfig``
-    defaults: Swin-T backbone, BERT-base text encoder, 900 queries, 6 + 6 layers). The tokenizer
-    has a small word list instead of BERT's vocabulary (the embedding table keeps its real size).
-    """
-    from transformers import (
-        BertConfig,
-        BertTokenizerFast,
-        GroundingDinoConfig,
-        GroundingDinoForObjectDetection,
-        GroundingDinoImageProcessorPil,
-        GroundingDinoProcessor,
-        SwinConfig,
-    )
-
-    out = Path(out)
-    tokenizer = BertTokenizerFast(vocab={word: i for i, word in enumerate(_BERT_WORDS)})
-    if tiny:
-        image_processor = GroundingDinoImageProcessorPil(size={"shortest_edge": 64, "longest_edge": 96})
-        config = GroundingDinoConfig(
-            backbone_config=SwinConfig(
-                embed_dim=8, depths=[1, 1, 1, 1], num_heads=[1, 1, 1, 1], window_size=2, image_size=64,
-                out_features=["stage2", "stage3", "stage4"],
-            ),
-            text_config=BertConfig(
-                vocab_size=len(_BERT_WORDS), hidden_size=16, num_hidden_layers=1, num_attention_heads=2,
-                intermediate_size=32, max_position_embeddings=64,
-            ),
-            num_queries=30, encoder_layers=1, decoder_layers=2, encoder_ffn_dim=32, decoder_ffn_dim=32, d_model=32,
-            encoder_attention_heads=2, decoder_attention_heads=2, num_feature_levels=3, encoder_n_points=1,
-            decoder_n_points=1, max_text_len=32,
-        )
-    else:
-        image_processor = GroundingDinoImageProcessorPil()  # shortest edge 800, longest 1333, as the real one
-        config = GroundingDinoConfig()
-    _save_random(GroundingDinoForObjectDetection, config, out, seed, half)
-    GroundingDinoProcessor(image_processor=image_processor, tokenizer=tokenizer).save_pretrained(out)
-    return out
-
-
-def random_sam2(out: str | Path, *, tiny: bool, seed: int = 2, half: bool = False) -> Path:
-    """A randomly initialised SAM 2 folder; full size is SAM 2.1 Hiera-L (1024 px input)."""
-    import json
-
-    from transformers import (
-        Sam2Config,
-        Sam2HieraDetConfig,
-        Sam2MaskDecoderConfig,
-        Sam2Model,
-        Sam2PromptEncoderConfig,
-        Sam2VisionConfig,
-    )
-
-    out = Path(out)
-    if tiny:
-        backbone = Sam2HieraDetConfig(
-            hidden_size=8, image_size=[64, 64], blocks_per_stage=[1, 1, 2, 1], embed_dim_per_stage=[8, 16, 32, 64],
-            num_attention_heads_per_stage=[1, 1, 1, 1], window_size_per_stage=[4, 4, 2, 2], global_attention_blocks=[3],
-            window_positional_embedding_background_size=[2, 2],
-        )
-        config = Sam2Config(
-            vision_config=Sam2VisionConfig(
-                backbone_config=backbone, backbone_channel_list=[64, 32, 16, 8],
-                backbone_feature_sizes=[[16, 16], [8, 8], [4, 4]], fpn_hidden_size=32,
-            ),
-            prompt_encoder_config=Sam2PromptEncoderConfig(hidden_size=32, image_size=64, patch_size=16),
-            mask_decoder_config=Sam2MaskDecoderConfig(hidden_size=32, mlp_dim=64, num_attention_heads=2, iou_head_hidden_dim=32),
-        )
-        side = 64
-    else:
-        backbone = Sam2HieraDetConfig(
-            hidden_size=144, num_attention_heads=2, image_size=[1024, 1024], blocks_per_stage=[2, 6, 36, 4],
-            embed_dim_per_stage=[144, 288, 576, 1152], num_attention_heads_per_stage=[2, 4, 8, 16],
-            window_size_per_stage=[8, 4, 16, 8], global_attention_blocks=[23, 33, 43],
-            window_positional_embedding_background_size=[7, 7],
-        )
-        config = Sam2Config(vision_config=Sam2VisionConfig(backbone_config=backbone, backbone_channel_list=[1152, 576, 288, 144]))
-        side = 1024
-    _save_random(Sam2Model, config, out, seed, half)
-    (out / "preprocessor_config.json").write_text(
-        json.dumps({"image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225], "size": {"height": side, "width": side}})
-    )
-    return out
-
-
-def random_dinov2(out: str | Path, *, tiny: bool, seed: int = 3, half: bool = False) -> Path:
-    """A randomly initialised DINOv2 folder; full size is ViT-S/14 (dinov2-small)."""
-    import json
-
-    from transformers import Dinov2Config, Dinov2Model
-
-    out = Path(out)
-    if tiny:
-        config = Dinov2Config(hidden_size=16, num_hidden_layers=1, num_attention_heads=2, intermediate_size=32, patch_size=14, image_size=56)
-    else:
-        config = Dinov2Config(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, mlp_ratio=4, patch_size=14, image_size=518)
-    _save_random(Dinov2Model, config, out, seed, half)
-    (out / "preprocessor_config.json").write_text(json.dumps({"image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225]}))
-    return out
-
 
 # ---------------------------------------------------------------------------- the scene
 
@@ -345,7 +100,7 @@ def smoke_scene(tiny: bool) -> SmokeScene:
     poses = (placed(0.0, 0.03, 0.06), placed(0.03, -0.05, 0.035))
     render = render_meshes([table, red, blue], camera, [placed(0, 0, -0.01), *poses])
     masks = np.stack([render.instance == 1, render.instance == 2])
-    amodal = np.stack([render_meshes([m], camera, [p]).mask for m, p in zip((red, blue), poses)])
+    amodal = np.stack([render_meshes([m], camera, [p]).mask for m, p in zip((red, blue), poses, strict=True)])
     depth = render.depth.astype(np.float32)
     normal = camera_from_world[:3, :3] @ np.array([0.0, 0.0, 1.0])
     plane = np.append(normal, -normal @ camera_from_world[:3, 3])
@@ -628,26 +383,195 @@ def markdown(results: list[StageResult], device: str, tiny: bool) -> str:
     return "\n".join(lines) + "\n"
 
 
+# ---------------------------------------------------------------------------- the whole profile
+
+REPO = Path(__file__).resolve().parents[1]
+REALDATA = REPO.parent / "shared" / "realdata"
+
+
+@dataclasses.dataclass
+class StageCost:
+    """What one stage's computed steps cost over the whole run."""
+
+    backend: str
+    calls: int = 0
+    seconds: float = 0.0
+    peak_gib: float | None = None
+
+
+@contextlib.contextmanager
+def stage_costs(device: str) -> Iterator[dict[str, StageCost]]:
+    """Seconds and peak GPU memory of every computed step, by stage, while the block runs.
+
+    Wraps the steps' one caching core (``steps.run_cached``) around its computation, so stored
+    results cost nothing and model loading counts in the first call. Steps must run one at a time
+    (``workers=1``) for the peaks to be one stage's.
+    """
+    from scenecomplete.pipeline import steps
+
+    gpu = _Gpu(device)
+    costs: dict[str, StageCost] = {}
+    original = steps.run_cached
+
+    def measured(store: Any, config: Any, args: Any, result_type: Any, compute: Any, budget: Any) -> Any:
+        def timed(digest: str, key: Any) -> Any:
+            gpu.reset()
+            started = time.perf_counter()
+            try:
+                return compute(digest, key)
+            finally:
+                gpu.sync()
+                cost = costs.setdefault(config.stage, StageCost(config.name))
+                cost.calls += 1
+                cost.seconds += time.perf_counter() - started
+                if gpu.peak_gib() is not None:
+                    cost.peak_gib = max(cost.peak_gib or 0.0, gpu.peak_gib())
+
+        return original(store, config, args, result_type, timed, budget)
+
+    steps.run_cached = measured
+    try:
+        yield costs
+    finally:
+        steps.run_cached = original
+
+
+TINY_CHEAP = {  # the CPU-only stages' cheapest settings, where the stage's backend has them
+    "register": {"global_starts": 0, "table_turns": 1, "principal_flips": False},
+    "simulate": {"decomposition": "convex_hull", "settle_s": 0.2},
+}
+
+
+def tiny_overrides(weights: Path) -> dict[str, Any]:
+    """The foundation profile on CPU with tiny random models; the stages whose models need a code
+    clone and CUDA (InstantMesh, FoundationPose) and the remote VLM run their classical backends,
+    and the CPU-only stages their cheapest settings: a check of the wiring and its cost, in minutes."""
+    from scenecomplete.pipeline.config import load_pipeline_config
+
+    overrides: dict[str, Any] = {
+        "enumerate.backend": "classical",
+        "generate.backend": "classical",
+        "register.backend": "classical",
+        "segment.grounding_dino_dir": str(random_grounding_dino(weights / "grounding-dino", tiny=True)),
+        "segment.sam2_dir": str(random_sam2(weights / "sam2", tiny=True)),
+        "segment.device": "cpu",
+        "segment.max_detections": 1,
+        "inpaint.model_dir": str(random_inpainting_pipeline(weights / "sd-inpainting", tiny=True)),
+        "inpaint.device": "cpu",
+        "inpaint.resolution": 32,
+        "inpaint.steps": 2,
+        "scale.dinov2_dir": str(random_dinov2(weights / "dinov2", tiny=True)),
+        "scale.device": "cpu",
+        "scale.resolution": 56,
+    }
+    pipeline = load_pipeline_config("foundation", overrides=overrides)
+    for stage, cheap in TINY_CHEAP.items():
+        fields = type(pipeline.stage(stage)).model_fields if stage in pipeline.stages else {}
+        overrides.update({f"{stage}.{name}": value for name, value in cheap.items() if name in fields})
+    return overrides
+
+
+def run_profile(out: Path, args: argparse.Namespace, device: str) -> dict[str, Any]:
+    """The whole profile on ``args.scenes`` generated scenes and ``args.real`` real frames, under ``out``."""
+    from scenecomplete.benchmark.realdata import run_real_benchmark
+    from scenecomplete.benchmark.run import ensure_default_set, run_benchmark
+    from scenecomplete.benchmark.scenes import DEFAULT_SEEDS
+    from scenecomplete.evaluation import MetricsConfig
+    from scenecomplete.pipeline.config import load_pipeline_config
+    from scenecomplete.pipeline.doctor import preflight
+
+    overrides = tiny_overrides(out / "tiny-weights") if args.tiny else {}
+    preflight(load_pipeline_config(args.profile, seeds=args.seeds, overrides=overrides))
+    summary: dict[str, Any] = {"profile": args.profile, "seeds": args.seeds, "tiny": args.tiny, "overrides": overrides}
+    with stage_costs(device) as costs:
+        if args.scenes:
+            started = time.perf_counter()
+            generated = ensure_default_set(out / "input" / "generated", seeds=DEFAULT_SEEDS[: args.scenes])
+            summary["generation_s"] = time.perf_counter() - started
+            # --tiny: the pipeline alone, scored on fewer samples (random models' figures only show the scoring runs).
+            fewer = MetricsConfig(n_volume_samples=100_000, n_object_volume_samples=10_000, n_surface_points=512)
+            methods, metrics = (["pipeline"], fewer) if args.tiny else (["pipeline", "hull_extrude"], None)
+            summary["generated"] = run_benchmark(
+                out / "generated", dataset_url=str(generated), methods=methods, profile=args.profile,
+                seeds=args.seeds, limit=args.scenes, overrides=overrides, workers=1, metrics=metrics,
+            )
+        if args.real and Path(args.realdata).is_dir():
+            summary["real"] = run_real_benchmark(
+                out / "real", str(args.realdata), profile=args.profile, seeds=args.seeds, limit=args.real,
+                overrides=overrides, workers=1,
+            )
+        elif args.real:
+            summary["real_skipped"] = f"no real frames at {args.realdata}"
+    summary["stages"] = {stage: dataclasses.asdict(cost) for stage, cost in costs.items()}
+    return summary
+
+
+def profile_markdown(summary: dict[str, Any]) -> str:
+    """Seconds and peak GPU memory per stage, then the quality figures of both sets."""
+    lines = [f"## The {summary['profile']} profile, {summary['seeds']} seed(s)" + (" (tiny random models, CPU)" if summary["tiny"] else ""),
+             "", "| stage | backend | computed calls | seconds | s per call | peak GPU GiB |", "|---|---|---|---|---|---|"]
+    for stage, cost in summary["stages"].items():
+        peak = "—" if cost["peak_gib"] is None else f"{cost['peak_gib']:.2f}"
+        lines.append(f"| {stage} | {cost['backend']} | {cost['calls']} | {cost['seconds']:.1f} | "
+                     f"{cost['seconds'] / max(cost['calls'], 1):.2f} | {peak} |")
+    generated = summary.get("generated")
+    if generated:
+        lines += ["", f"Generated scenes: {generated['scenes']} (report: generated/report.md)", "",
+                  "| method | MIoU | CD x1e4 | MMD-EMD x1e2 | GC % |", "|---|---|---|---|---|"]
+        for name, row in generated["methods"].items():
+            lines.append(f"| {name} | {row['miou']:.3f} | {row['cd'] * 1e4:.2f} | {row['mmd_emd'] * 1e2:.2f} | {row['gc']:.1f} |")
+        lines += [f"- scene {scene} failed: {reason}" for scene, reason in generated["failed"].items()]
+    real = summary.get("real")
+    if real:
+        row = real["overall"]
+        lines += ["", f"Real frames: {real['frames']} (report: real/report.md)", "",
+                  "| frames | failed | table found | count ok | coverage | free-space | oversize | far |", "|---|---|---|---|---|---|---|---|",
+                  f"| {row['frames']} | {row['failed']} | {row['table_found_fraction']:.2f} | {row['count_ok_fraction']:.2f} | "
+                  f"{row['coverage']:.3f} | {row['free_space_violation']:.4f} | {row['oversize_pieces']} | {row['far_pieces']} |"]
+    if summary.get("real_skipped"):
+        lines += ["", f"Real frames: skipped ({summary['real_skipped']})"]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Run every foundation backend once and report time and GPU memory.")
+    parser = argparse.ArgumentParser(description="The foundation profile on a few scenes: seconds and GPU memory per stage, quality.")
+    parser.add_argument("--out", default="gpu-smoke", help="Output folder: report.md, summary.json and every result under it.")
     parser.add_argument("--device", default="auto", help="auto (CUDA if present), cpu, cuda, cuda:N")
-    parser.add_argument("--tiny", action="store_true", help="Tiny random models (for a CPU check of the wiring).")
-    parser.add_argument("--only", nargs="*", default=None, help="Stages to run (segment inpaint scale generate register).")
-    parser.add_argument("--out", default=None, help="Also write the Markdown report to this file.")
+    parser.add_argument("--tiny", action="store_true", help="Tiny random models on CPU (checks the wiring in under 2 minutes).")
+    parser.add_argument("--profile", default="foundation", help="Profile of the whole-pipeline part (foundation, foundation-offline).")
+    parser.add_argument("--seeds", type=int, default=1, help="Hypotheses per object in the whole-pipeline part.")
+    parser.add_argument("--scenes", type=int, default=3, help="Generated scenes (0: none).")
+    parser.add_argument("--real", type=int, default=3, help="Real frames (0: none).")
+    parser.add_argument("--realdata", default=str(REALDATA), help="Folder of real frames (upstream layout).")
+    parser.add_argument("--only", nargs="*", default=None, help="Backends part: only these stages (segment inpaint scale generate register).")
+    parser.add_argument("--skip-pipeline", action="store_true", help="Only the per-backend part.")
     parser.add_argument("--verbose", action="store_true", help="Log model loading and failures' tracebacks.")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
     from scenecomplete.backends.foundation._common import resolve_device
+    from scenecomplete.errors import SceneCompleteError
 
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     device = resolve_device(args.device)
     started = time.perf_counter()
-    results = run_smoke(device, args.tiny, set(args.only) if args.only else None)
-    report = markdown(results, device, args.tiny) + f"\nTotal {time.perf_counter() - started:.1f} s.\n"
+    results = run_smoke(device, args.tiny, set(args.only) if args.only else None, scratch=out / "backend-models")
+    report = markdown(results, device, args.tiny)
+    failed = any(r.status == "failed" for r in results)  # a backend that is not set up is reported, not an error
+    if not args.skip_pipeline:
+        try:
+            summary = run_profile(out, args, device)
+        except SceneCompleteError as error:  # the preflight's list, or a set that could not be built
+            report += f"\n## The {args.profile} profile: not run\n\n{error}\n"
+            failed = True
+        else:
+            (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+            report = profile_markdown(summary) + "\n## Each backend once\n\n" + report
+            failed |= bool(summary.get("generated", {}).get("failed")) or bool(summary.get("real", {}).get("overall", {}).get("failed"))
+    report += f"\nTotal {time.perf_counter() - started:.1f} s; everything is under {out}/.\n"
     print(report)
-    if args.out:
-        Path(args.out).write_text(report)
-    # A backend that is not set up here is reported, not an error; one that broke is.
-    return 1 if any(r.status == "failed" for r in results) else 0
+    (out / "report.md").write_text(report)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

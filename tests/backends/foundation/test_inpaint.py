@@ -269,12 +269,32 @@ class TestGpuSmokeScript:
         from scripts import gpu_smoke
 
         monkeypatch.delenv(_common.WEIGHTS_ROOT_ENV, raising=False)
-        report = tmp_path / "smoke.md"
-        assert gpu_smoke.main(["--device", "cpu", "--tiny", "--out", str(report)]) == 0
-        text = report.read_text()
+        assert gpu_smoke.main(["--device", "cpu", "--tiny", "--out", str(tmp_path / "smoke"), "--skip-pipeline"]) == 0
+        text = (tmp_path / "smoke" / "report.md").read_text()
         rows = {tuple(cell.strip() for cell in line.split("|")[1:3]): line for line in text.splitlines() if line.startswith("| ")}
         for stage, backend in (("segment", "grounded_sam2"), ("inpaint", "diffusion"), ("scale", "dinov2")):
             assert "| ok |" in rows[(stage, backend)], rows[(stage, backend)]
         for stage, backend in (("generate", "instantmesh"), ("generate", "hunyuan3d"), ("register", "foundationpose")):
             assert "| unavailable |" in rows[(stage, backend)]
         assert "git clone https://github.com/NVlabs/FoundationPose" in text
+
+    @pytest.mark.slow
+    def test_tiny_whole_profile_on_generated_and_real_frames(self, tmp_path, monkeypatch):
+        """The whole profile on 3 generated scenes and 3 real frames (the realdata folder, when
+        present); one row per stage of the step table; everything under the one output folder."""
+        import json
+
+        from scenecomplete.pipeline.steps import stage_names
+        from scripts import gpu_smoke
+
+        monkeypatch.delenv(_common.WEIGHTS_ROOT_ENV, raising=False)
+        out = tmp_path / "smoke"
+        assert gpu_smoke.main(["--device", "cpu", "--tiny", "--out", str(out)]) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        assert list(summary["stages"]) == list(stage_names())
+        assert summary["generated"]["scenes"] == 3 and not summary["generated"]["failed"]
+        if gpu_smoke.REALDATA.is_dir():
+            assert summary["real"]["frames"] == 3
+        text = (out / "report.md").read_text()
+        assert "| segment | grounded_sam2 |" in text and "| inpaint | diffusion |" in text and "| scale | dinov2 |" in text
+        assert all(str(path).startswith(str(out)) for path in summary["overrides"].values() if str(path).startswith("/"))
