@@ -67,6 +67,10 @@ PROFILES: dict[str, dict[str, Any]] = {
         "simulate": {"backend": "mujoco"},
     },
 }
+# The paper's other models with no VLM (a GPU machine without an external API): the classical
+# enumerator names the objects the tabletop analysis finds ("red box"), and Grounding DINO takes
+# those names as its prompts. Chosen by name, never as a fallback when the VLM is unreachable.
+PROFILES["foundation-offline"] = {**PROFILES["foundation"], "enumerate": {"backend": "classical"}}
 
 
 class IngestConfig(BaseModel):
