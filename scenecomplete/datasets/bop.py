@@ -184,7 +184,7 @@ class BopReader(DatasetReader):
 
     def scene_ids(self) -> list[str]:
         """Ids of every frame with an RGB image; lists folders, reads no file."""
-        ids = []
+        ids: list[str] = []
         for split, folder in self._split_folders().items():
             split_path = f"{self.root}/{folder}"
             if self.splits is not None and not self.fs.isdir(split_path):
@@ -506,7 +506,8 @@ def write_bop_models(root: str, models: dict[int, "trimesh.Trimesh"], names: dic
         mesh_mm = mesh.copy()
         mesh_mm.apply_scale(1000.0)
         write_bytes_atomic(
-            join_url(root, "models", _model_file_name(obj_id)), mesh_mm.export(file_type="ply", encoding="binary")
+            join_url(root, "models", _model_file_name(obj_id)),
+            mesh_mm.export(file_type="ply", encoding="binary"),  # type: ignore[arg-type]  # PLY is bytes; typed as any format's
         )
         lower, upper = np.asarray(mesh_mm.bounds, dtype=np.float64)
         entry: dict[str, Any] = {"diameter": _diameter(mesh_mm.vertices)}

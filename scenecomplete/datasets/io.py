@@ -122,7 +122,7 @@ def image_size(data: bytes, url: str) -> tuple[int, int]:
                 return image.size
         except Image.DecompressionBombError as error:
             raise LimitExceeded(
-                url, f"image header claims more than {2 * Image.MAX_IMAGE_PIXELS / 1e6:.0f} megapixels, over the "
+                url, f"image header claims more than {2 * (Image.MAX_IMAGE_PIXELS or 0) / 1e6:.0f} megapixels, over the "
                 "limit (ingest.limits.max_pixels)"
             ) from error
         except UnidentifiedImageError as error:

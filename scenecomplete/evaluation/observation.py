@@ -320,7 +320,7 @@ def _surface_agreement(
     clean: np.ndarray, intrinsics: CameraIntrinsics, masks: np.ndarray, ms: list[trimesh.Trimesh], surface_tol: float
 ) -> tuple[float, tuple[float, ...], int]:
     """(a): the scene's share of explained observed points, each object's, and the point count."""
-    union_pts = backproject(clean, intrinsics, masks.any(axis=0))
+    union_pts = backproject(clean, intrinsics, np.any(masks, axis=0))
     scene_fraction = float("nan")
     if len(union_pts):
         d = _surface_distance(_distance_scene(ms), union_pts)
@@ -402,4 +402,4 @@ def depth_disagreement(
         region = region & valid
         return float(error[region].mean()) if region.any() else float("nan")
 
-    return mean_over(masks.any(axis=0)), tuple(mean_over(mask) for mask in masks)
+    return mean_over(np.any(masks, axis=0)), tuple(mean_over(mask) for mask in masks)

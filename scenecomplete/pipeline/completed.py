@@ -92,6 +92,7 @@ class CompletedScene:
         placed = next(o for o in self.manifest.objects if o.object_index == index)
         hypothesis = next(h for h in placed.hypotheses if h.provenance.seed == seed)
         mesh = self._store.get_mesh(hypothesis.mesh)
+        assert hypothesis.pose is not None  # a committed hypothesis was registered
         mesh.apply_transform(hypothesis.pose.as_matrix())
         return mesh
 

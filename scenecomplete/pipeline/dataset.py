@@ -29,6 +29,7 @@ import traceback
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
+from functools import partial
 from typing import Any
 
 from scenecomplete.errors import BudgetExceeded, ConfigError, SceneCompleteError
@@ -203,7 +204,7 @@ def run_scenes(
 def in_process(scene_ids: Sequence[str], process: Callable[[str], Any]) -> Iterable[tuple[str, Attempt]]:
     """Attempts that run ``process(scene_id)`` here, one scene after another, in order."""
     for scene_id in scene_ids:
-        yield scene_id, lambda scene_id=scene_id: process(scene_id)
+        yield scene_id, partial(process, scene_id)
 
 
 def describe_failure(error: BaseException) -> SceneFailure:

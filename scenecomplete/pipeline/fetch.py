@@ -32,6 +32,7 @@ import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -192,7 +193,7 @@ def _from_hub(
         if pinned is not None:
             expected["sha256"] = pinned["sha256"]
         dest = target / spec.folder / name
-        files[name] = _fetch_file(lambda start, dest=dest, name=name: _http_range(hub, hub.url(repo, commit, name), start), dest,
+        files[name] = _fetch_file(partial(_http_range, hub, hub.url(repo, commit, name)), dest,
                                   expected, f"{repo}@{commit[:12]}: {name}", report, say)
     return {"repo": repo, "revision": spec.revision, "commit": commit, "stage": source.stage, "files": files}
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
@@ -101,7 +101,7 @@ def _body(obj: SimObject, world: np.ndarray, config: "ExportParams") -> Body:
     )
 
 
-def _row(body: Body, outcome: dict[str, object]) -> ObjectSettle:
+def _row(body: Body, outcome: dict[str, Any]) -> ObjectSettle:
     return ObjectSettle(
         index=body.source.index,
         name=body.source.name,
@@ -114,7 +114,7 @@ def _row(body: Body, outcome: dict[str, object]) -> ObjectSettle:
         rotation_deg=float(outcome["rotation_deg"]),
         penetration_m=float(outcome["penetration_m"]),
         settled=bool(outcome["settled"]),
-        settled_pose=tuple(tuple(float(v) for v in row) for row in np.asarray(outcome["settled_pose"])),
+        settled_pose=tuple((float(a), float(b), float(c), float(d)) for a, b, c, d in np.asarray(outcome["settled_pose"])),
     )
 
 

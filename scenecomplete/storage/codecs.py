@@ -79,7 +79,7 @@ def decode_npy(data: bytes, source: str = "<bytes>") -> np.ndarray:
 
 
 def encode_ply(mesh: "trimesh.Trimesh") -> bytes:
-    return mesh.export(file_type="ply", encoding="binary")
+    return mesh.export(file_type="ply", encoding="binary")  # type: ignore[return-value]  # PLY is bytes; typed as any format's
 
 
 def decode_mesh(data: bytes, file_type: str, source: str = "<bytes>") -> "trimesh.Trimesh":
