@@ -23,6 +23,7 @@ commit of the scene once they are older than :data:`ORPHAN_AGE_S`. See docs/stor
 
 from __future__ import annotations
 
+import builtins
 import errno
 import logging
 import os
@@ -34,6 +35,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import datetime, timezone
+from types import ModuleType
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import fsspec
@@ -49,6 +51,7 @@ from scenecomplete.storage.s3 import S3Options, is_s3_url
 from scenecomplete.storage.s3 import storage_options as url_options
 from scenecomplete.validation import check_scene_id
 
+fcntl: ModuleType | None
 try:
     import fcntl
 except ImportError:  # pragma: no cover - not on Windows
@@ -238,7 +241,7 @@ class ArtifactStore:
 
     def put_mesh(self, key: str, mesh: "trimesh.Trimesh") -> ArtifactRef:
         if key.endswith(".glb"):
-            return self.put_bytes(key, mesh.export(file_type="glb"), "model/gltf-binary")
+            return self.put_bytes(key, mesh.export(file_type="glb"), "model/gltf-binary")  # type: ignore[arg-type]  # GLB is bytes
         return self.put_bytes(key, codecs.encode_ply(mesh), "model/ply")
 
     def get_mesh(self, key_or_ref: str | ArtifactRef) -> "trimesh.Trimesh":
@@ -306,15 +309,15 @@ class ArtifactStore:
                     )
         key = self.scene_key(manifest.scene_id, MANIFEST_NAME)
         data = manifest.model_dump_json(indent=2).encode()
-        replaced, ref = self._install(key, data, manifest.scene_id, replace_if)
-        if ref is None:
+        replaced, committed = self._install(key, data, manifest.scene_id, replace_if)
+        if committed is None:
             return None
         self._remove_replaced(replaced, manifest)
         try:
             self.collect_garbage(manifest.scene_id)
         except StorageError as error:  # the commit has landed; what is left is found next time
             log.warning("%s", error)
-        return ref
+        return committed
 
     def read_manifest(self, scene_id: str) -> SceneManifest | None:
         """The committed manifest of a scene, or None if the scene was never committed.
@@ -332,7 +335,7 @@ class ArtifactStore:
             raise ArtifactCorrupted(f"{self.uri(key)} is not a readable scene manifest: rerun the scene to replace it")
         return manifest
 
-    def committed_scenes(self) -> list[str]:
+    def committed_scenes(self) -> builtins.list[str]:  # the class has a method named list
         """Scene ids that have a committed manifest."""
         return sorted(
             key.split("/")[1] for key in self.list("scenes") if key.endswith(f"/{MANIFEST_NAME}") and key.count("/") == 2
@@ -342,7 +345,7 @@ class ArtifactStore:
         """Delete one version folder of a scene (a commit that failed, or one that was replaced)."""
         self._remove_tree(self.version_prefix(scene_id, version))
 
-    def collect_garbage(self, scene_id: str, older_than_s: float = ORPHAN_AGE_S) -> list[str]:
+    def collect_garbage(self, scene_id: str, older_than_s: float = ORPHAN_AGE_S) -> builtins.list[str]:
         """Remove the scene's version folders that its manifest does not name and that are older
         than ``older_than_s``, and (locally) temporary files as old; returns the versions removed.
 
