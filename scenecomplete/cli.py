@@ -132,7 +132,7 @@ def _parse_overrides(values: list[str]) -> dict[str, object]:
 def run(
     input: Annotated[str, typer.Argument(help="A frame folder or dataset (any reader's layout), path or URL.")],
     out: Annotated[str, typer.Option("--out", help="Where results go: a path, file://, s3://bucket/prefix, ...")],
-    profile: Annotated[str, typer.Option(help="Backend profile: classical (CPU, default) or foundation (GPU).")] = "classical",
+    profile: Annotated[str, typer.Option(help="Backend profile: classical (CPU, default), foundation (GPU), foundation-offline (GPU, no VLM).")] = "classical",
     seeds: Annotated[Optional[int], typer.Option(
         min=1, help="Hypotheses per object (seeds of inpaint and generate); default: the --config file's, else 4.")] = None,
     scene: Annotated[Optional[list[str]], typer.Option(help="Only these scene ids (repeatable).")] = None,
@@ -160,18 +160,8 @@ def run(
     scene's outcome, and .log beside it holds the run's log with any traceback. Exit code: 0 all
     scenes done, 1 some failed, 2 an error stopped the run, 130 interrupted (Ctrl-C).
     """
-    from rich.progress import Progress
-
     from scenecomplete.datasets import open_dataset
-    from scenecomplete.pipeline.dataset import (
-        DatasetInterrupted,
-        SceneResult,
-        Shard,
-        failure_line,
-        in_process,
-        run_scenes,
-        store_recorder,
-    )
+    from scenecomplete.pipeline.dataset import Shard
     from scenecomplete.pipeline.executor import failing_as
     from scenecomplete.pipeline.runner import reconstruct_frame
     from scenecomplete.validation import check_scene_id
@@ -191,6 +181,26 @@ def run(
         with failing_as("read"):
             frame = reader.read(scene_id).frame
         return reconstruct_frame(frame, pipeline, store, workers=workers)
+
+    done, log_uri = _reconstruct_scenes(scene_ids, reconstruct, store, pipeline)
+    if done.failed:
+        _report_failed(store, done, len(scene_ids), log_uri)
+        raise typer.Exit(code=EXIT_FAILED_SCENES)
+
+
+def _reconstruct_scenes(scene_ids: list[str], reconstruct, store, pipeline):
+    """Every scene through the library's dataset loop, one line each as it ends, under a progress
+    bar; ``(the run, where its log went)``. Ctrl-C writes what was done and exits 130."""
+    from rich.progress import Progress
+
+    from scenecomplete.pipeline.dataset import (
+        DatasetInterrupted,
+        SceneResult,
+        failure_line,
+        in_process,
+        run_scenes,
+        store_recorder,
+    )
 
     with _RunLog() as log_text, Progress(console=console, transient=True) as progress:
         bar = progress.add_task("reconstructing", total=len(scene_ids))
@@ -215,10 +225,7 @@ def run(
             _say(interrupted.message(), "bold red")
             _write_log(store, interrupted.run, log_text)
             raise typer.Exit(code=EXIT_INTERRUPTED) from None
-    log_uri = _write_log(store, done, log_text)
-    if done.failed:
-        _report_failed(store, done, len(scene_ids), log_uri)
-        raise typer.Exit(code=EXIT_FAILED_SCENES)
+    return done, _write_log(store, done, log_text)
 
 
 def _chosen_scenes(input: str, reader, scene: Optional[list[str]]) -> list[str]:
@@ -353,6 +360,9 @@ def doctor(
     _say(f"{len(missing)} thing(s) missing; what to do:", "bold red", stdout)
     for problem in missing:
         _say(f"- {problem}", out=stdout)
+    if any(not check.ok for row in diagnoses for check in row.checks if check.aspect == "weights"):
+        _say(f"every checkpoint at once: scenecomplete models fetch --profile {profile} --dir DIR, then "
+             "export SCENECOMPLETE_WEIGHTS_DIR=DIR (docs/foundation.md)", out=stdout)
     raise typer.Exit(code=EXIT_FAILED_SCENES)
 
 

@@ -31,6 +31,7 @@ def test_doctor_lists_every_stage_and_exits_1_when_something_is_missing():
     assert listed == list(stage_names())
     assert "thing(s) missing; what to do:" in result.output
     assert "- scale.dinov2: DINOv2 (dinov2_dir): DINOv2 weights not found" in result.output
+    assert "every checkpoint at once: scenecomplete models fetch --profile foundation --dir DIR" in result.output
 
 
 def test_doctor_passes_on_the_classical_profile():
