@@ -10,7 +10,10 @@ A small API, used by every module of this package:
 - :func:`resolve_device` / :func:`resolve_dtype`: ``"auto"`` → CUDA when available, else CPU;
   half precision only on CUDA.
 - :func:`require`: import an optional package or raise :class:`BackendUnavailable` saying what
-  to install.
+  to install; :func:`package_check`: the same as a doctor row (importable? version).
+- ``TorchBackendConfig.checks()``: what ``scenecomplete doctor`` and the run preflight check (its
+  ``packages``, each ``needed_weights()`` folder with its digest, the device against
+  ``gpu_need_gib``); ``needed_weights()`` and ``manual_setup`` are also what ``models fetch`` reads.
 - :func:`resolve_weights`: a weights directory from the config field, ``$SCENECOMPLETE_WEIGHTS_DIR``
   or the local Hugging Face cache (offline), or :class:`BackendUnavailable` naming the field,
   the expected path and the model id to download.
