@@ -24,7 +24,7 @@ class ClassicalEnumerateConfig(BackendConfig):
 
     stage: ClassVar[str] = "enumerate"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "5"
+    version: ClassVar[str] = "6"
     shared: ClassVar[tuple[str, ...]] = ("analysis",)
 
     analysis: TabletopParams = Field(

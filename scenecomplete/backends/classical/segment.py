@@ -42,7 +42,7 @@ class ClassicalSegmentConfig(BackendConfig):
 
     stage: ClassVar[str] = "segment"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "5"
+    version: ClassVar[str] = "6"
     shared: ClassVar[tuple[str, ...]] = ("analysis",)
 
     analysis: TabletopParams = Field(

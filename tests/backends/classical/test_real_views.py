@@ -9,7 +9,8 @@ import pytest
 import trimesh
 
 from scenecomplete.backends.classical.tabletop import TabletopParams, analyze_tabletop
-from scenecomplete.backends.classical.tabletop.merge import occluding_steps
+from scenecomplete.backends.classical.tabletop.merge import merge_regions, occluding_steps
+from scenecomplete.backends.classical.tabletop.support import _depth_fattened
 from scenecomplete.geometry.camera import pixel_rays
 from scenecomplete.geometry.plane import plane_angle_deg
 from scenecomplete.model import CameraIntrinsics, RGBDFrame
@@ -137,3 +138,52 @@ def test_a_smoothed_depth_step_is_occluding_and_a_convex_crease_is_not():
         assert not steps[:, :15].any() and not steps[:, 24:].any()
         # At the ramp the near side (the first) is in front; elsewhere nobody is.
         assert first_front[:, 19].all() == expected and not second_front.any()
+
+
+def _box_heights(fatten_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Heights above the table (metres) of a 10 cm box on a table, 60 px square, and the mask of
+    its colour outline; ``fatten_px``: how far the box's depth spills over the table beside it."""
+    height = np.zeros((160, 160), np.float32)
+    coloured = np.zeros((160, 160), bool)
+    coloured[50:110, 50:110] = True
+    reach = slice(50 - fatten_px, 110 + fatten_px)
+    height[reach, reach] = 0.10
+    return height, coloured
+
+
+@pytest.mark.parametrize(("fatten_px", "fattened"), [(0, False), (1, False), (6, True)])
+def test_depth_outlines_are_fattened_only_where_the_depth_spills_beside_the_colour(fatten_px, fattened):
+    height, coloured = _box_heights(fatten_px)
+    valid = np.ones_like(coloured)
+    assert _depth_fattened(height, coloured, valid & ~coloured, 0.006, 0.25) is fattened
+
+
+def test_depth_fattening_unmeasured_without_an_object_on_the_table():
+    height, coloured = _box_heights(6)
+    # The box stands on a plate: what lies beyond its band is not the table.
+    height[20:140, 20:140] = np.maximum(height[20:140, 20:140], 0.015)
+    valid = np.ones_like(coloured)
+    assert _depth_fattened(height, coloured, valid & ~coloured, 0.006, 1.0)
+    assert _depth_fattened(np.zeros_like(height), np.zeros_like(coloured), valid, 0.006, 1.0)
+
+
+def _merged_labels(shared_px: int) -> np.ndarray:
+    """A 60x30 px body and a 4x30 px bar of a similar colour (a cap's, or another object's)
+    beside its right end, overlapping its rows by ``shared_px``; flat depth, no creases."""
+    labels = np.zeros((90, 90), np.int32)
+    labels[20:50, 10:70] = 1
+    labels[50 - shared_px : 80 - shared_px, 70:74] = 2
+    rgb = np.zeros((90, 90, 3), np.float32)
+    rgb[labels == 1] = (200, 160, 40)
+    rgb[labels == 2] = (150, 80, 40)  # colour distance 15.5: alike, not the same colour
+    depth = np.where(labels > 0, 0.7, 0.0).astype(np.float32)
+    none = np.zeros(labels.shape, bool)
+    return merge_regions(
+        labels, depth=depth, height=None, jump=none, concave=none, rgb=rgb, fragment_pixels=200, params=TabletopParams()
+    )
+
+
+@pytest.mark.parametrize(("shared_px", "regions"), [(2, 2), (20, 1)])
+def test_a_part_joins_its_body_along_its_outline_but_not_at_its_tip(shared_px, regions):
+    merged = _merged_labels(shared_px)
+    assert np.unique(merged[merged > 0]).size == regions

@@ -243,14 +243,16 @@ class _RegionGraph:
         distance = float(colour_distance(self.rgb_sum[a] / area[a], self.rgb_sum[b] / area[b]))
         small = a if area[a] <= area[b] else b
         if area[small] < self.fragment_pixels and jump_fraction <= params.jump_boundary:
-            # A fragment joins a neighbour of its colour (a sliver between creases) or, across a
-            # boundary with no depth jump at all, one that surrounds it (print on a box, a
-            # highlight) or any neighbour when it is tiny. A small region of another colour at a
-            # crease or a step is a small object of its own (a fork on a plate).
+            # A fragment joins a neighbour of its colour that it lies along (a sliver between
+            # creases) or, across a boundary with no depth jump at all, one that surrounds it
+            # (print on a box, a highlight) or any neighbour when it is tiny. A small region of
+            # another colour at a crease or a step is a small object of its own (a fork on a
+            # plate), and so is one that only touches a neighbour at a point.
             seamless = jump_fraction <= 0.1
             enclosed = seamless and total / max(1.0, perimeter[small]) >= 0.6
             tiny = seamless and not cut and area[small] < self.fragment_pixels / 4
-            if enclosed or tiny or distance < 2 * params.colour_merge:
+            alike = distance < 2 * params.colour_merge and total >= params.part_shared * perimeter[small]
+            if enclosed or tiny or alike:
                 # Fragments first, smallest and most similar first; the boundary length favours
                 # the neighbour that surrounds the fragment.
                 return -1e6 + area[small] + distance - total / 10.0
@@ -279,13 +281,16 @@ class _RegionGraph:
             return params.colour_merge + distance
         # A concave crease without a depth step between regions of one and the same colour is
         # most often a joint of one object (a drill's handle, a bottle's neck), not two objects;
-        # so is a much smaller part of a similar colour there (a cap, a mug's handle).
+        # so is a much smaller part of a similar colour there (a cap, a mug's handle), which
+        # sits on its body along part of its outline, where a tool lying against a bottle
+        # touches it at its tip.
         if jump_fraction <= 0.2 and distance < params.crease_colour_merge:
             return distance
         if (
             jump_fraction <= 0.2
             and area[small] < params.part_fraction * (area[a] + area[b] - area[small])
             and distance < 2 * params.colour_merge
+            and total >= params.part_shared * perimeter[small]
         ):
             return params.colour_merge + distance
         return None

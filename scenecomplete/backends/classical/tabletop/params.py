@@ -117,6 +117,13 @@ class TabletopParams(BaseModel):
         le=1,
         description="A region this much smaller than its neighbour, joined by a crease, may be its part (a cap).",
     )
+    part_shared: float = Field(
+        default=0.1,
+        ge=0,
+        le=1,
+        description="Fraction of its outline a part or a fragment of a similar colour must share with the "
+        "region it joins (a cap sits on its bottle; an object that only touches another at its tip is not its part).",
+    )
     solidity_tolerance: float = Field(
         default=0.02, ge=0, description="How much less convex than its parts a colour-blind merge may be."
     )
@@ -157,6 +164,13 @@ class TabletopParams(BaseModel):
     )
     halo_height: float = Field(
         default=0.05, ge=0, description="Highest a table-coloured pixel of that band may read, metres."
+    )
+    halo_evidence: float = Field(
+        default=0.25,
+        ge=0,
+        le=1,
+        description="Share of the pixels just outside clearly coloured objects that must read above the table "
+        "for the frame's depth outlines to count as fattened, so that the halo band applies at all.",
     )
 
     @model_validator(mode="after")

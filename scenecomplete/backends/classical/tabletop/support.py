@@ -154,11 +154,14 @@ def foreground_on_table(
     # and form the regions that carry things.
     facing_up = at_table[::2, ::2] & (np.einsum("hwc,c->hw", coarse_normals, plane[:3].astype(np.float32)) > 0.85)
     table_coloured = np.isfinite(colour_distance_sq) & (colour_distance_sq <= params.surface_colour_sigma**2)
+    # Sensors whose depth outlines coincide with the colour outlines have no halo to remove,
+    # and a table-coloured part of an object (a plate's slope, a ball's pale side) would go.
+    fattened = _depth_fattened(height, unlike_table & valid, valid & ~unlike_table, min_height, params.halo_evidence)
     halo = _depth_halo(
         at_table & table_coloured,
         table_coloured & valid & (height > min_height) & (height < params.halo_height),
         colour_edge,
-        params.halo_px,
+        params.halo_px if fattened else 0,
     )
     rising = rising & ~halo
     surface = _main_surface((facing_up & like_table[::2, ::2]) | halo[::2, ::2], rising[::2, ::2])
@@ -205,6 +208,50 @@ def _set_off(flat: np.ndarray, table: np.ndarray, rgb: np.ndarray, threshold: fl
     keep = (ring == 0) | (colour_distance(inside_colour, outside_colour) > threshold)
     keep[0] = False
     return keep[labels]
+
+
+# The band just outside an object's colour outline, and the ring beyond it that must be the
+# table for the object to be measured (a fork on a plate has the plate around it), pixels.
+_FATTENED_BAND_PX = (1.5, 4.5)
+_FATTENED_TABLE_RING_PX = (8.5, 12.5)
+# Objects measured: coloured unlike the table, at least this high (metres), with enough band pixels.
+_FATTENED_OBJECT_HEIGHT = 0.02
+_FATTENED_MIN_BAND_PIXELS = 20
+
+
+def _depth_fattened(
+    height: np.ndarray, coloured: np.ndarray, others: np.ndarray, min_height: np.ndarray | float, evidence: float
+) -> bool:
+    """Whether the frame's depth outlines are wider than its colour outlines, as stereo and
+    structured-light sensors' are (foreground fattening: the depth of an object's edge spills
+    over the pixels beside it).
+
+    Measured beside the objects whose colour the table does not have (``coloured``, ``(H, W)``
+    bool) and that stand on the table: over the band 2-4 pixels outside each one, the share
+    of the other pixels (``others``) that read above the table (``height`` over ``min_height``).
+    The median over objects must reach ``evidence``. With no such object to measure, the
+    depth is taken as fattened, as real sensors' is.
+    """
+    objects = coloured & (height > _FATTENED_OBJECT_HEIGHT)
+    objects = cv2.morphologyEx(objects.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)).astype(bool)
+    labels, count = ndimage.label(objects)
+    if count == 0:
+        return True
+    distance, (rows, cols) = ndimage.distance_transform_edt(~objects, return_indices=True)
+    nearest = labels[rows, cols]
+    raised = others & (height > min_height)
+
+    def raised_share(ring_px: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        ring = others & (distance > ring_px[0]) & (distance <= ring_px[1])
+        pixels = np.bincount(nearest[ring], minlength=count + 1)
+        above = np.bincount(nearest[ring], weights=raised[ring].astype(np.float64), minlength=count + 1)
+        return above / np.maximum(pixels, 1), pixels
+
+    band, band_pixels = raised_share(_FATTENED_BAND_PX)
+    beyond, _ = raised_share(_FATTENED_TABLE_RING_PX)
+    measured = (band_pixels >= _FATTENED_MIN_BAND_PIXELS) & (beyond < 0.5)
+    measured[0] = False
+    return not measured.any() or float(np.median(band[measured])) >= evidence
 
 
 def _depth_halo(surface: np.ndarray, candidates: np.ndarray, colour_edge: np.ndarray, width: int) -> np.ndarray:
