@@ -38,6 +38,7 @@ import numpy as np
 import trimesh
 
 from scenecomplete.benchmark import report
+from scenecomplete.benchmark.physics import physics_summary, reconstruction_row
 from scenecomplete.datasets.io import join_url, read_json, read_label_image
 from scenecomplete.errors import InputError
 from scenecomplete.evaluation.matching import mask_iou_matrix, match_by_masks
@@ -483,6 +484,7 @@ def evaluate_frame(sample: SceneSample, pipeline: Any) -> FrameOutcome:
         record["mask_agreement"] = foreground_agreement(truth.foreground, predicted)
     else:
         record["mask_agreement"] = None
+    record["physics"] = {"pipeline": reconstruction_row(store, manifest)}
     record["metric_seconds"] = time.perf_counter() - started
     return FrameOutcome(
         record=_jsonable(record), rgb=np.asarray(frame.rgb), intrinsics=K, masks=predicted,
@@ -658,6 +660,7 @@ def aggregate_real(records: list[dict[str, Any]]) -> dict[str, Any]:
         "overall": overall,
         "per_source": {s: summarise([r for r in records if r["source"] == s]) for s in sources},
         "bars": check_bars(overall),
+        "physics": physics_summary(records),
     }
 
 

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from scenecomplete.benchmark import physics
 from scenecomplete.benchmark.baselines import LABELS, VARIANTS, base_method
 from scenecomplete.datasets.meshes import object_mesh_in_camera
 from scenecomplete.pipeline.export import instance_panel
@@ -72,6 +73,7 @@ def write_report(out_dir: Path, summary: dict[str, Any], per_scene: list[dict[st
         means = [np.mean([r.get(s, 0.0) for r in stage_rows]) for s in stages]
         total = sum(sum(r.values()) for r in stage_rows)
         lines.append("| " + " | ".join(f"{m:.2f}" for m in means) + f" | {sum(means):.2f} | {total / max(objects, 1):.2f} |")
+    lines += physics.report_lines(summary.get("physics", {}))
     lines += ["", f"Peak resident memory of the benchmark process: {summary['peak_rss_mb']:.0f} MB.", "",
               "![MIoU vs visible fraction](iou_vs_visible.png)", ""]
     if stage_rows:
@@ -328,6 +330,7 @@ def write_real_report(out_dir: Path, summary: dict[str, Any], records: list[dict
             f"{'yes' if r['count_ok'] else 'no'} | {_fmt(r['coverage'], 1, 3)} | {r['reference']}{' (flagged)' if r['reference_flagged'] else ''} | "
             f"{_fmt(r['free_space_violation'], 1, 4)} | {r['oversize_pieces']} | {r['far_pieces']} | {mask} | {r['cpu_seconds']:.1f} | {note.replace('|', '/')} |"
         )
+    lines += physics.report_lines(summary.get("physics", {}))
     lines += ["", f"Peak resident memory of the benchmark process: {summary['peak_rss_mb']:.0f} MB.", "",
               "![all frames](contact_sheet.png)", ""]
     path = out_dir / "report.md"

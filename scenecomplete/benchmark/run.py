@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from scenecomplete.benchmark import report
+from scenecomplete.benchmark import physics, report
 from scenecomplete.benchmark.baselines import (
     BASELINES,
     VARIANTS,
@@ -345,6 +345,8 @@ def score_scene(
             seconds["pipeline"] = time.perf_counter() - started
             reconstructions.update(produced)
             record["stage_seconds"] = pipeline.last_timings
+            simulate = pipeline.config.stage("simulate")
+            record["physics"] = physics.physics_record(pipeline.store, pipeline.last_manifest, sample, table, simulate)
             if "pipeline_seed0" in produced:
                 reconstructions["pipeline_best_of_k"] = best_of_hypotheses(
                     gt_meshes, gt_masks, produced["pipeline"], pipeline.last_hypotheses
@@ -458,6 +460,7 @@ def aggregate(per_scene: list[dict[str, Any]], methods: Sequence[str]) -> dict[s
         "ratios_vs_partial": ratios,
         "category_iou": {m: {c: float(np.mean(v)) for c, v in cats.items()} for m, cats in categories.items()},
         "category_counts": {m: {c: len(v) for c, v in cats.items()} for m, cats in categories.items()},
+        "physics": physics.physics_summary(per_scene),
     }
 
 

@@ -59,8 +59,15 @@ class ExportParams(BaseModel):
         default_factory=dict, description="kg/m^3 by prompt word, added to (or replacing) the built-in table."
     )
     friction: tuple[float, float, float] = Field(
-        default=(0.8, 0.005, 0.0001), description="MuJoCo friction: sliding, torsional, rolling."
+        default=(0.8, 0.005, 0.002), description="MuJoCo friction: sliding, torsional (m), rolling (m)."
     )
+    condim: Literal[3, 4, 6] = Field(
+        default=6, description="Contact dimensions: 3 sliding only, 4 adds torsional, 6 adds rolling friction."
+    )
+    contact_timeconst_s: float = Field(
+        default=0.005, gt=0.0, description="MuJoCo solref time constant of contacts (smaller: stiffer, less sinking)."
+    )
+    impratio: float = Field(default=10.0, ge=1.0, description="Elliptic-cone friction-to-normal impedance ratio (less slip).")
     table_margin_m: float = Field(default=0.10, ge=0.0, description="The table box extends this far past the objects.")
     table_thickness_m: float = Field(default=0.05, gt=0.0, description="Thickness of the static table box, metres.")
     timestep_s: float = Field(default=0.002, gt=0.0, le=0.01, description="Simulation step of the MJCF scene.")

@@ -67,9 +67,15 @@ def mjcf(bodies: Sequence[Body], table: Table, config: "ExportParams") -> bytes:
     root = ET.Element("mujoco", model="scenecomplete")
     # balanceinertia: a thin object's inertia can miss the triangle inequality by rounding only.
     ET.SubElement(root, "compiler", angle="radian", meshdir="meshes", balanceinertia="true", boundmass="1e-5", boundinertia="1e-12")
-    ET.SubElement(root, "option", timestep=f"{config.timestep_s:g}", gravity="0 0 -9.81", integrator="implicitfast")
+    # Elliptic cones with impratio > 1 keep resting objects from creeping under MuJoCo's soft contacts.
+    ET.SubElement(
+        root, "option", timestep=f"{config.timestep_s:g}", gravity="0 0 -9.81", integrator="implicitfast",
+        cone="elliptic", impratio=f"{config.impratio:g}",
+    )  # fmt: skip
     default = ET.SubElement(root, "default")
-    ET.SubElement(default, "geom", friction=_f(config.friction))
+    ET.SubElement(
+        default, "geom", friction=_f(config.friction), condim=str(config.condim), solref=f"{config.contact_timeconst_s:g} 1"
+    )
     asset = ET.SubElement(root, "asset")
     world = ET.SubElement(root, "worldbody")
     ET.SubElement(world, "light", pos="0 0 2", dir="0 0 -1", directional="true")

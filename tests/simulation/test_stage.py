@@ -57,3 +57,35 @@ def test_the_export_is_cached_and_only_it_recomputes_for_its_own_parameters(stor
     assert again.metrics["settle"] == first.metrics["settle"]
     changed = reconstruct_frame(box_frame(), _config(default_density=900.0), store)
     assert _calls(changed) == {"simulate": 1}
+
+
+def test_each_further_sample_is_exported_too(store):
+    from scenecomplete.model import SceneStatus
+    from scenecomplete.pipeline import export, steps
+    from scenecomplete.pipeline.ingest import ingest_frame
+    from scenecomplete.pipeline.results import SampledScene
+
+    config = _config()
+    frame_ref = ingest_frame(store, box_frame(), config.ingest)
+    stage = config.stage
+    enumerated = steps.enumerate_objects(store, stage("enumerate"), frame_ref)
+    segmentation = steps.segment_objects(store, stage("segment"), frame_ref, enumerated)
+    registered = []
+    for mask in segmentation.masks:
+        for seed in range(2):
+            inpainted = steps.inpaint_object(store, stage("inpaint"), frame_ref, segmentation, mask.object_index, seed)
+            generated = steps.generate_shape(store, stage("generate"), frame_ref, segmentation, inpainted)
+            scaled = steps.scale_shape(store, stage("scale"), frame_ref, segmentation, inpainted, generated)
+            registered.append(steps.register_shape(store, stage("register"), frame_ref, segmentation, inpainted, generated, scaled))
+    selection = steps.select_scene(store, stage("select"), frame_ref, segmentation, registered)
+    top = {index: order[0] for index, order in selection.ranking.items()}
+    other = {index: order[-1] for index, order in selection.ranking.items()}
+    drawn = selection.model_copy(update={"samples": (SampledScene(choice=top, score=0.0, weight=0.6),
+                                                     SampledScene(choice=other, score=-1.0, weight=0.4))})  # fmt: skip
+    simulated = steps.simulate_scene(store, stage("simulate"), frame_ref, segmentation, registered, drawn)
+    assert [e.sample for e in simulated.exports] == [None, 1]
+    manifest = export.commit_scene(
+        store, frame_ref, config, segmentation, registered, drawn, SceneStatus.COMPLETE, "", [], simulation=simulated
+    )
+    assert "simulation/scene.xml" in manifest.files and "samples/1/simulation/scene.xml" in manifest.files
+    assert set(manifest.metrics["settle_samples"]) == {"1"}
