@@ -274,7 +274,8 @@ def _check_keys(update: Mapping[str, Any], classes: Mapping[str, type[BackendCon
                 continue
             # Checked in its own layer, since a later one may replace it (the CLI always passes seeds).
             try:
-                TypeAdapter(Annotated[field.annotation, field]).validate_python(value)
+                annotated: Any = Annotated[field.annotation, field]  # a type built at run time
+                TypeAdapter(annotated).validate_python(value)
             except ValidationError as error:
                 raise ConfigError(f"invalid pipeline configuration in {source}: {_reasons(error, key)} (got {value!r})") from error
         else:
@@ -337,10 +338,12 @@ def _build(tree: Mapping[str, Any], profile: str) -> PipelineConfig:
         stage: {**tree[stage], **{section: sections[section] for section in classes[stage].shared}} for stage in stage_names()
     }
     try:
-        return PipelineConfig(
-            profile="custom" if _differs(tree, profile) else profile,
-            stages=stages,
-            **{key: tree[key] for key in SETTINGS if key in tree},
+        return PipelineConfig.model_validate(
+            {
+                "profile": "custom" if _differs(tree, profile) else profile,
+                "stages": stages,
+                **{key: tree[key] for key in SETTINGS if key in tree},
+            }
         )
     except ValidationError as error:
         raise ConfigError(f"invalid pipeline configuration: {_reasons(error)}") from error

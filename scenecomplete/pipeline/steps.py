@@ -64,7 +64,7 @@ log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------------------- backends
 
-_built: dict[tuple[type, str], Any] = {}
+_built: dict[tuple[type, str, str], Any] = {}
 _build_lock = threading.Lock()
 
 
@@ -299,8 +299,11 @@ def segment_objects(
                     area=int(segment.mask.sum()),
                 )
             )
-        plane = None if segmentation.table_plane is None else tuple(float(v) for v in segmentation.table_plane)
-        return SegmentResult(digest=digest, masks=tuple(masks), table_plane=plane, message=segmentation.message)
+        plane = None if segmentation.table_plane is None else [float(v) for v in segmentation.table_plane]
+        # Validated as the model's 4-tuple (a list converts as a tuple would).
+        return SegmentResult.model_validate(
+            {"digest": digest, "masks": tuple(masks), "table_plane": plane, "message": segmentation.message}
+        )
 
     return run_cached(store, config, (frame_ref, enumerated), SegmentResult, compute, budget)
 
@@ -326,7 +329,7 @@ def inpaint_object(
             seed=seed,
             amodal_mask=store.put_mask(key("amodal_mask.png"), view.mask),
             amodal_rgb=store.put_image(key("amodal_rgb.png"), view.rgb),
-            crop=tuple(int(v) for v in view.crop),
+            crop=(int(view.crop[0]), int(view.crop[1]), int(view.crop[2]), int(view.crop[3])),
         )
 
     return run_cached(store, config, (frame_ref, segmentation, object_index, seed), InpaintResult, compute, budget)
