@@ -1,33 +1,27 @@
-"""GPU smoke test of the `foundation` backends: load time, run time and peak GPU memory per stage.
+"""GPU check of the `foundation` profile: seconds and peak GPU memory per stage, and quality figures.
 
-Every foundation backend is built from its config and run once on a small synthetic tabletop
-scene (two boxes, one hiding part of the other). Where real weights are configured (the usual
-``$SCENECOMPLETE_WEIGHTS_DIR`` layout or explicit ``--weights`` folders), they are used; where
-they are absent, a **randomly initialised model of the real size** is written to a temporary
-folder first and loaded through the backend's ordinary loading code, so the timings and memory
-are those of the real architecture (the outputs are noise, which is fine for a smoke test):
+Two parts, everything under ``--out`` (``report.md``, ``summary.json``, inputs, stores, reports):
 
-| stage | backend | random stand-in (full size) |
-|---|---|---|
-| segment | grounded_sam2 | Grounding DINO (Swin-T + BERT-base, grounding-dino-tiny's config) and SAM 2 (Hiera-L) |
-| inpaint | diffusion | Stable Diffusion 2 inpainting (UNet 865M, OpenCLIP-H text encoder, VAE) |
-| scale | dinov2 | DINOv2 ViT-S/14 |
-| generate | instantmesh, hunyuan3d | none: they need their code installed (see docs/foundation.md); measured only when it and their weights are there |
-| register | foundationpose | none: needs its clone, compiled extensions and weights; measured only when present |
-
-The enumerate stage's VLM is an HTTP service, not a local model; it is not part of the smoke.
+1. **The whole profile** (:func:`run_profile`): its preflight, then 3 generated YCB scenes scored
+   against their ground truth beside HullExtrude, and 3 real frames of ``../shared/realdata``
+   scored on the observation; one row per stage of the step table with its computed calls,
+   seconds and peak GPU memory (:func:`stage_costs`).
+2. **Each backend once** (:func:`run_smoke`) on a small rendered tabletop: load s, run s, peak GPU
+   GiB. Where a backend's weights are absent, a randomly initialised model of the real size
+   (``scenecomplete.backends.foundation.stand_ins``) is loaded through the backend's ordinary
+   loading code, so time and memory are the real architecture's. InstantMesh, Hunyuan3D-2 and
+   FoundationPose need their code installed and are measured only where it is.
 
 Usage::
 
-    python scripts/gpu_smoke.py                      # on a GPU machine: full-size models, Markdown table
-    python scripts/gpu_smoke.py --device cpu --tiny  # anywhere: tiny random models, < 60 s on 2 cores
-    python scripts/gpu_smoke.py --only inpaint --out smoke.md
+    python scripts/gpu_smoke.py --out gpu-smoke                        # GPU machine, weights fetched
+    python scripts/gpu_smoke.py --out gpu-smoke --profile foundation-offline
+    python scripts/gpu_smoke.py --tiny --device cpu --out /tmp/smoke   # anywhere: tiny random models on CPU
 
-A stage whose backend cannot run (a package, clone or weights missing) is a row saying why; it
-does not stop the others. The exit status is 0 when every stage that could run ran, 1 otherwise.
-
-The random-model builders (``random_*``) are also what the unit tests use to exercise the real
-loading code paths on CPU.
+``--tiny`` replaces the VLM, InstantMesh and FoundationPose (remote, or CUDA-only clones) by the
+classical backends and checks the wiring and its cost, not quality. A backend that is not set up
+is a row saying why; the exit status is 1 when a backend broke, a scene failed, or the
+preflight found something missing (see docs/foundation.md).
 """
 
 from __future__ import annotations
