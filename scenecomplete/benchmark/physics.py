@@ -65,6 +65,7 @@ def _parses(path: Path) -> bool:
 
 def ground_truth_settle(sample: SceneSample, table_plane: np.ndarray | None, params: ExportParams) -> dict[str, Any]:
     """The ground-truth scene exported and settled as the pipeline's is: the ceiling."""
+    assert sample.ground_truth is not None  # the callers score only frames with ground truth
     objects = [
         SimObject(index, obj.name, object_mesh(obj), obj.pose.as_matrix())
         for index, obj in enumerate(sample.ground_truth.objects)

@@ -10,6 +10,7 @@ version folder; one killed outright leaves it to the store's garbage collection.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -27,6 +28,9 @@ from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.results import RegisterResult, SegmentResult, SelectResult, SimulateResult
 from scenecomplete.pipeline.samples import uncertainty_colours, write_samples
 from scenecomplete.storage import ArtifactStore
+
+if TYPE_CHECKING:
+    import trimesh
 
 # Distinct colours for the preview and scene.glb, one per object (tab10).
 PALETTE = np.array(
@@ -129,6 +133,7 @@ def _write_scene(
         order = list(selection.ranking.get(index, ())) if selection is not None else []
         if not order:
             continue
+        assert selection is not None  # an object has an order only from a selection
         hypotheses = _hypotheses(config, index, order, by_key, selection)
         best = by_key[(index, order[0])]
         mesh = store.get_mesh(best.mesh)
@@ -190,7 +195,8 @@ def _write_simulation(store: ArtifactStore, key, simulation: SimulateResult | No
     for each further sample; see docs/simulation.md) and the settle checks for the manifest's metrics."""
     if simulation is None:
         return {}, {}
-    files, metrics = {}, {}
+    files: dict = {}
+    metrics: dict[str, Any] = {}
     for export in simulation.exports:
         folder = "simulation" if export.sample is None else f"samples/{export.sample}/simulation"
         for name, ref in export.files.items():
@@ -283,7 +289,7 @@ def commit_failure(
     return manifest if installed is not None else None
 
 
-def scene_glb(meshes: Sequence[tuple[int, str, object, np.ndarray]]) -> bytes:
+def scene_glb(meshes: Sequence[tuple[int, str, trimesh.Trimesh, np.ndarray]]) -> bytes:
     """Every object as its own named geometry, placed in the camera frame (metres, no axis change)."""
     import trimesh
 
@@ -300,7 +306,7 @@ def scene_glb(meshes: Sequence[tuple[int, str, object, np.ndarray]]) -> bytes:
 
 
 def instance_panel(
-    meshes: Sequence[object],
+    meshes: Sequence[trimesh.Trimesh],
     intrinsics,
     background: np.ndarray,
     colour_index: Sequence[int] | None = None,
@@ -326,7 +332,7 @@ def instance_panel(
 def preview_image(
     store: ArtifactStore,
     frame_ref: FrameRef,
-    meshes: Sequence[tuple[int, str, object, np.ndarray]],
+    meshes: Sequence[tuple[int, str, trimesh.Trimesh, np.ndarray]],
     *,
     colours: np.ndarray | None = None,
 ) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
+from functools import partial
 
 from scenecomplete.errors import BackendUnavailable
 from scenecomplete.simulation.export import Exporter
@@ -27,7 +28,7 @@ class MujocoExportConfig(BackendConfig, ExportParams):
     def checks(self) -> list[Check]:
         """MuJoCo, and the package of the chosen decomposition (none for one convex hull)."""
         needed = ["mujoco", {"coacd": "coacd", "vhacd": "vhacdx"}.get(self.decomposition)]
-        return [probe("package", module, lambda module=module: _version(module)) for module in needed if module]
+        return [probe("package", module, partial(_version, module)) for module in needed if module]
 
 
 def _version(module: str) -> str:

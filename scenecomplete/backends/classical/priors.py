@@ -88,7 +88,7 @@ def draw_prior(
     family = families[int(rng.choice(len(families), p=p / p.sum()))]
     round_ = int(rng.integers(ROUNDS))
     half = SHRINK if seed % 2 else GROW
-    grown = int(rng.integers(half["grow"][0], half["grow"][1] + 1))
-    back = int(rng.integers(half["grow_back"][0], half["grow_back"][1] + 1))
+    grown = int(rng.integers(int(half["grow"][0]), int(half["grow"][1]) + 1))
+    back = int(rng.integers(int(half["grow_back"][0]), int(half["grow_back"][1]) + 1))
     low, high = np.log(half["reach_scale"])
     return HiddenPrior(family, round_, grown, back, float(np.exp(rng.uniform(low, high))))
