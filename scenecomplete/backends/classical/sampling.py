@@ -11,7 +11,9 @@ read as an unnormalised log-posterior at a temperature ``T``: ``p(c) ∝ exp(S(c
   ``p(h | the others)``, with a few sweeps between draws. A hypothesis that would sink into
   another object (penetration above ``max_penetration``) or float above every support
   (floating above ``max_floating``) is not drawn unless the object holds it already, so every
-  sample is a physically plausible scene. Only scenes not drawn before are kept (a repeat adds
+  sample is a physically plausible scene; nor is one outside its object's ``faithful`` set (the
+  hypotheses that explain the seen depth about as well as the selected one), so every sample
+  agrees with the observation. Only scenes not drawn before are kept (a repeat adds
   nothing to a set of alternatives); each kept scene's weight is ``exp(S / T)`` normalised over
   the kept set.
 
@@ -59,9 +61,14 @@ def draw_scenes(
     max_penetration: float,
     max_floating: float,
     seed: int,
+    faithful: dict[int, set[int]] | None = None,
     attempts_per_sample: int = 20,
 ) -> SceneSamples:
-    """Up to ``samples`` distinct scenes, the selected one first (module docstring)."""
+    """Up to ``samples`` distinct scenes, the selected one first (module docstring).
+
+    ``faithful`` maps an object to the positions of the hypotheses a sample may give it (None:
+    all); the selected hypothesis is always allowed.
+    """
     rng = np.random.default_rng(seed)
     kept = [dict(selected)]
     seen = {_key(selected, objects)}
@@ -71,13 +78,30 @@ def draw_scenes(
             break
         for _ in range(sweeps):
             for i in objects:
-                current[i] = _redraw(i, counts[i], current, conditional, rng, temperature, max_penetration, max_floating)
+                allowed = None if faithful is None else faithful.get(i, set()) | {selected[i]}
+                current[i] = _redraw(
+                    i, counts[i], current, conditional, rng, temperature, max_penetration, max_floating, allowed
+                )
         key = _key(current, objects)
         if key not in seen:
             seen.add(key)
             kept.append(dict(current))
     scores = [total(choice) for choice in kept]
     return SceneSamples(tuple(kept), tuple(float(s) for s in scores), tuple(float(w) for w in softmax(scores, temperature)))
+
+
+FIDELITY_TERMS = ("depth_error", "surface_in_free_space", "volume_in_free_space")
+"""The selection's terms that measure disagreement with what the camera saw (lower is better)."""
+
+
+def faithful_set(terms: Sequence[dict[str, float]], selected: int, tolerance: float) -> set[int]:
+    """Positions of an object's hypotheses whose :data:`FIDELITY_TERMS` are at most
+    ``tolerance`` (relative, plus 0.01) worse than those of the selected hypothesis."""
+    best = terms[selected]
+    return {
+        h for h, own in enumerate(terms)
+        if all(own[name] <= best[name] * (1.0 + tolerance) + 0.01 for name in FIDELITY_TERMS)
+    }
 
 
 def _redraw(
@@ -89,13 +113,14 @@ def _redraw(
     temperature: float,
     max_penetration: float,
     max_floating: float,
+    faithful: set[int] | None,
 ) -> int:
-    parts = [conditional(i, h, current) for h in range(count)]
-    allowed = [
-        h == current[i] or (p["penetration"] <= max_penetration and p["floating"] <= max_floating)
-        for h, p in enumerate(parts)
+    candidates = [h for h in range(count) if faithful is None or h in faithful or h == current[i]]
+    parts = {h: conditional(i, h, current) for h in candidates}
+    options = [
+        h for h in candidates
+        if h == current[i] or (parts[h]["penetration"] <= max_penetration and parts[h]["floating"] <= max_floating)
     ]
-    options = [h for h in range(count) if allowed[h]]
     weights = softmax([parts[h]["score"] for h in options], temperature)
     return int(options[int(rng.choice(len(options), p=weights))])
 

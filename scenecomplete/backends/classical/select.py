@@ -40,7 +40,8 @@ the unary terms), ``score``, ``registration_fitness`` and ``volume`` (m^3).
 Weights and samples (:mod:`.sampling`): each hypothesis's posterior weight is the softmax of
 the reported scores of its object at ``temperature`` (recorded as the term ``weight``), and
 ``samples`` complete scenes are drawn from ``exp(scene score / temperature)``, the selected
-scene first.
+scene first, each object only among the hypotheses that explain the seen depth and free space
+about as well as its selected one (``sample_fidelity``).
 
 Known limit: every term looks at what the camera saw, so among hypotheses that all agree with
 the observation (a generator that carves by free space makes them so) the one that fits the
@@ -58,7 +59,7 @@ import cv2
 import numpy as np
 from pydantic import Field
 
-from scenecomplete.backends.classical.sampling import draw_scenes, softmax
+from scenecomplete.backends.classical.sampling import draw_scenes, faithful_set, softmax
 from scenecomplete.errors import SceneCompleteError
 from scenecomplete.geometry.render import MeshRaycaster
 from scenecomplete.model import CameraIntrinsics
@@ -159,6 +160,12 @@ class ClassicalSelectConfig(BackendConfig):
     )
     sample_max_floating: float = Field(
         default=0.34, ge=0.0, description="A sample never moves an object to a hypothesis floating more (1: 4 cm)."
+    )
+    sample_fidelity: float = Field(
+        default=0.1,
+        ge=0.0,
+        description="A sample gives an object only hypotheses whose depth error and free-space terms are at most "
+        "this much (relative, plus 0.01) worse than its selected hypothesis's: every sample agrees with what was seen.",
     )
     sample_seed: int = Field(default=0, description="Seed of the sampler's random stream.")
     # Search.
@@ -288,6 +295,9 @@ def _samples(
         max_penetration=config.sample_max_penetration,
         max_floating=config.sample_max_floating,
         seed=config.sample_seed,
+        faithful={
+            i: faithful_set([h.terms for h in hypotheses[i]], choice[i], config.sample_fidelity) for i in objects
+        },
     )
     return tuple(
         SceneSample({i: hypotheses[i][c[i]].candidate.hypothesis_index for i in objects}, score, weight)

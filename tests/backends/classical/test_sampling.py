@@ -60,3 +60,20 @@ def test_softmax_is_stable_and_normalised():
     assert weights.sum() == pytest.approx(1.0)
     assert weights[0] / weights[1] == pytest.approx(np.e)
     assert len(list(itertools.chain(softmax([0.0], 0.5)))) == 1
+
+
+def test_samples_keep_to_each_objects_faithful_hypotheses():
+    drawn = draw(samples=12, faithful={0: {1}, 1: {2}})
+    assert {c[0] for c in drawn.choices} <= {0, 1} and {c[1] for c in drawn.choices} <= {0, 2}
+    assert len(drawn.choices) == 4  # the selected scene and the three other faithful combinations
+
+
+def test_the_faithful_set_is_within_the_tolerance_of_the_selected_hypothesis():
+    from scenecomplete.backends.classical.sampling import faithful_set
+
+    def terms(depth_error, surface=0.0, volume=0.0):
+        return {"depth_error": depth_error, "surface_in_free_space": surface, "volume_in_free_space": volume}
+
+    group = [terms(0.10), terms(0.115), terms(0.13), terms(0.10, surface=0.05), terms(0.05)]
+    assert faithful_set(group, 0, 0.1) == {0, 1, 4}
+    assert faithful_set(group, 0, 1.0) == {0, 1, 2, 4}
