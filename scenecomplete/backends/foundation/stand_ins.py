@@ -144,9 +144,9 @@ def random_inpainting_pipeline(out: str | Path, *, tiny: bool, seed: int = 0, ha
         requires_safety_checker=False,
     )
     if half:
-        pipe = pipe.to(torch.float16)
+        pipe = pipe.to(torch.float16)  # type: ignore[attr-defined]  # diffusers' lazy exports hide DiffusionPipeline's methods
     out = Path(out)
-    pipe.save_pretrained(out, safe_serialization=True)
+    pipe.save_pretrained(out, safe_serialization=True)  # type: ignore[attr-defined]  # as above
     return out
 
 
@@ -170,7 +170,7 @@ def random_grounding_dino(out: str | Path, *, tiny: bool, seed: int = 1, half: b
     defaults: Swin-T backbone, BERT-base text encoder, 900 queries, 6 + 6 layers). The tokenizer
     has a small word list instead of BERT's vocabulary (the embedding table keeps its real size).
     """
-    from transformers import (
+    from transformers import (  # type: ignore[attr-defined]  # BertTokenizerFast is exported lazily, unseen by the stub
         BertConfig,
         BertTokenizerFast,
         GroundingDinoConfig,
@@ -185,7 +185,7 @@ def random_grounding_dino(out: str | Path, *, tiny: bool, seed: int = 1, half: b
     if tiny:
         image_processor = GroundingDinoImageProcessorPil(size={"shortest_edge": 64, "longest_edge": 96})
         config = GroundingDinoConfig(
-            backbone_config=SwinConfig(
+            backbone_config=SwinConfig(  # type: ignore[call-arg]  # out_features is a real argument, typed as _out_features
                 embed_dim=8, depths=[1, 1, 1, 1], num_heads=[1, 1, 1, 1], window_size=2, image_size=64,
                 out_features=["stage2", "stage3", "stage4"],
             ),
@@ -258,7 +258,7 @@ def random_dinov2(out: str | Path, *, tiny: bool, seed: int = 3, half: bool = Fa
 
     out = Path(out)
     if tiny:
-        config = Dinov2Config(hidden_size=16, num_hidden_layers=1, num_attention_heads=2, intermediate_size=32, patch_size=14, image_size=56)
+        config = Dinov2Config(hidden_size=16, num_hidden_layers=1, num_attention_heads=2, intermediate_size=32, patch_size=14, image_size=56)  # type: ignore[call-arg]  # a real argument the stub omits
     else:
         config = Dinov2Config(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, mlp_ratio=4, patch_size=14, image_size=518)
     _save_random(Dinov2Model, config, out, seed, half)
