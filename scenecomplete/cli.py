@@ -6,7 +6,6 @@ import functools
 import io
 import logging
 import os
-import sys
 from collections.abc import Callable
 from typing import Annotated, Any, Optional
 
@@ -210,6 +209,7 @@ def _reconstruct_scenes(scene_ids: list[str], reconstruct, store, pipeline):
                 _say(failure_line(result.scene_id, result.failure), "red")
             else:
                 manifest = result.manifest
+                assert manifest is not None  # a scene that did not fail returned its manifest
                 note = f" — {manifest.message}" if manifest.message else ""
                 glb = manifest.files.get("scene_glb")
                 where = store.uri(glb.key) if glb is not None else store.uri(store.scene_prefix(result.scene_id))
@@ -556,6 +556,7 @@ def demo(
     store = ArtifactStore(str(root / "pipeline-store"))
     [scene_id] = store.committed_scenes()
     manifest = store.read_manifest(scene_id)
+    assert manifest is not None  # committed_scenes lists the scenes that have one
     glb = manifest.files["scene_glb"]
     _say(f"reconstruction: {store.path(glb.key)} (objects/, poses.json, preview.png beside it; "
          f"{store.path(store.scene_key(scene_id, 'manifest.json'))} names every file)", out=stdout)
@@ -590,4 +591,4 @@ def main() -> None:  # pragma: no cover - console entry point wrapper
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    main()

@@ -14,7 +14,7 @@ import resource
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import trimesh
@@ -37,6 +37,7 @@ from scenecomplete.evaluation.volume import object_iou
 from scenecomplete.model import SceneFailure, SceneSample
 from scenecomplete.pipeline.dataset import Recorder, failure_reason, in_process, run_scenes
 from scenecomplete.pipeline.executor import failing_as
+from scenecomplete.simulation.params import ExportParams
 
 DEFAULT_SET_VERSION = "v2"
 
@@ -345,7 +346,8 @@ def score_scene(
             seconds["pipeline"] = time.perf_counter() - started
             reconstructions.update(produced)
             record["stage_seconds"] = pipeline.last_timings
-            simulate = pipeline.config.stage("simulate")
+            # The simulate backends' configs carry the export parameters (simulation.params.ExportParams).
+            simulate = cast(ExportParams, pipeline.config.stage("simulate"))
             record["physics"] = physics.physics_record(pipeline.store, pipeline.last_manifest, sample, table, simulate)
             if "pipeline_seed0" in produced:
                 reconstructions["pipeline_best_of_k"] = best_of_hypotheses(
