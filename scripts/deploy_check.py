@@ -13,6 +13,9 @@ From the repository root (the checkout workers run from), in a throwaway PREFECT
 4. a rerun of the same dataset and output, on a fresh worker: it must complete and name the
    crashed run it resumes.
 
+With ``--healthy-s 210``, also a flow that only waits that long, with heartbeats on: the
+automation must leave it Running until it completes (no false Crashed).
+
 Prints one JSON line of the measurements; exit 1 if a bar is missed. Takes 4-8 minutes.
 """
 
@@ -97,6 +100,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", type=int, default=6, help="generated scenes of the run that is killed")
     parser.add_argument("--skip-crash", action="store_true", help="only deploy and the bare run")
+    parser.add_argument("--healthy-s", type=float, default=0.0,
+                        help="also run a healthy flow this long with heartbeats on: the automation must leave it alone")
     args = parser.parse_args()
 
     home = Path(tempfile.mkdtemp(prefix="scenecomplete-deploy-check-"))
@@ -129,6 +134,8 @@ def main() -> int:
             bare = _run_deployment(env)
             state, took = _wait_state(client, bare, {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}, 600)
             result.update(bare_run_state=state, bare_run_s=round(took, 1))
+            if args.healthy_s > 0:
+                result["healthy_run_states"] = _healthy_run(env, args.healthy_s)
             if args.skip_crash:
                 return _report(result)
 
@@ -163,14 +170,33 @@ def main() -> int:
         for worker in workers:
             if worker.poll() is None:
                 os.killpg(worker.pid, signal.SIGTERM)
+                try:
+                    worker.wait(timeout=20)
+                except subprocess.TimeoutExpired:  # a worker may ignore SIGTERM while it polls
+                    os.killpg(worker.pid, signal.SIGKILL)
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=60)
         print(f"logs: {home}", file=sys.stderr)
 
 
+def _healthy_run(env: dict[str, str], seconds: float) -> list[str]:
+    """A flow that only waits, well past the automation's 90 s, sending heartbeats: its states."""
+    code = f"import time\nfrom prefect import flow\n@flow\ndef waits():\n    time.sleep({seconds})\n    return 'alive'\nwaits()\n"
+    subprocess.run([sys.executable, "-c", code], env={**env, "PREFECT_FLOWS_HEARTBEAT_FREQUENCY": "30"},
+                   capture_output=True, timeout=seconds + 300, check=False)
+    from prefect import get_client
+    from prefect.client.schemas.filters import FlowFilter, FlowFilterName
+
+    with get_client(sync_client=True) as client:
+        [run] = client.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=["waits"])), limit=1)
+        return [state.type.value for state in client.read_flow_run_states(run.id)]
+
+
 def _report(result: dict[str, object]) -> int:
     print(json.dumps(result))
     ok = result.get("bare_run_state") == "COMPLETED" and result.get("nightly_schedule_active") is True
+    if "healthy_run_states" in result:
+        ok &= result["healthy_run_states"] == ["PENDING", "RUNNING", "COMPLETED"]
     if "killed_run_state" in result:
         ok &= result["killed_run_state"] == "CRASHED" and float(result["crashed_after_kill_s"]) <= CRASH_BAR_S  # type: ignore[arg-type]
         ok &= result.get("rerun_state") == "COMPLETED" and result.get("rerun_names_the_crashed_run") is True

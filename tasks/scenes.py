@@ -8,19 +8,23 @@ and the flow holds one small record per scene, never the manifests.
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 from prefect import task
+from prefect.cache_policies import NO_CACHE
 from prefect.context import TaskRunContext
 from pydantic import BaseModel, Field
 
-from scenecomplete.datasets import open_dataset
-from scenecomplete.errors import ArtifactCorrupted
+from scenecomplete.datasets import DatasetReader, open_dataset
+from scenecomplete.datasets.limits import FrameLimits
+from scenecomplete.errors import ArtifactCorrupted, InputError
 from scenecomplete.model import FrameRef, SceneManifest, SceneStatus
 from scenecomplete.pipeline import steps
 from scenecomplete.pipeline.config import IngestConfig, PipelineConfig
@@ -110,7 +114,9 @@ def check_scene(scene_id: str, manifest: SceneManifest | None, config: PipelineC
     )
 
 
-@task(name="check-scenes", task_run_name="check-{first}-and-{more}-more", **retry_options({}))
+# No Prefect cache for either: the artifact store is the cache, and hashing a PipelineConfig into
+# a cache key cost ~65 ms a scene (a cheap scene's compute is ~100 ms).
+@task(name="check-scenes", task_run_name="check-{first}-and-{more}-more", cache_policy=NO_CACHE, **retry_options({}))
 def check_scenes_task(
     store: ArtifactStore, scene_ids: list[str], config: PipelineConfig, first: str = "", more: int = 0
 ) -> list[SceneCheck]:
@@ -126,6 +132,50 @@ def check_scenes_task(
 
 
 # ---------------------------------------------------------------------------- one scene
+
+
+READERS = 8
+_readers: OrderedDict[tuple[str, str | None, str, str], DatasetReader] = OrderedDict()
+_readers_lock = threading.Lock()
+
+
+def dataset_reader(dataset_url: str, layout: str | None, limits: FrameLimits, s3: Mapping[str, Any] | None) -> DatasetReader:
+    """The dataset's reader, opened once per process (and per limits and S3 settings).
+
+    A reader lists the dataset's scenes on its first read; opening one per scene task would list
+    a 10,000-scene dataset 10,000 times. Here each process (the flow's, each Dask worker) lists it
+    once; a scene added since is found by :func:`read_frame`, which reopens on a miss.
+    """
+    key = (dataset_url, layout, limits.model_dump_json(), json.dumps(dict(s3 or {}), sort_keys=True, default=str))
+    with _readers_lock:
+        if key in _readers:
+            _readers.move_to_end(key)
+            return _readers[key]
+    with s3_options_scope(s3):
+        reader = open_dataset(dataset_url, layout, limits=limits)
+    with _readers_lock:
+        _readers[key] = reader
+        while len(_readers) > READERS:
+            _readers.popitem(last=False)
+    return reader
+
+
+def read_frame(dataset_url: str, layout: str | None, scene_id: str, limits: FrameLimits, s3: Mapping[str, Any] | None) -> Any:
+    """One scene's sample, from the process's reader; a reader whose listing predates the scene is
+    replaced once."""
+    reader = dataset_reader(dataset_url, layout, limits, s3)
+    with s3_options_scope(s3):
+        try:
+            return reader.read(scene_id)
+        except InputError:
+            if scene_id in reader.scene_ids():
+                raise  # the scene is there and its files are wrong: the error stands
+    with _readers_lock:
+        for key in [k for k, v in _readers.items() if v is reader]:
+            del _readers[key]
+    fresh = dataset_reader(dataset_url, layout, limits, s3)
+    with s3_options_scope(s3):
+        return fresh.read(scene_id)
 
 
 class StepWork(BaseModel):
@@ -209,12 +259,11 @@ def ingest_task(
 
     Retried like a stage: the dataset may live on the same object store as the results.
     """
-    with s3_options_scope(store.s3_options):
-        frame = open_dataset(dataset_url, layout, limits=ingest.limits).read(scene_id).frame
+    frame = read_frame(dataset_url, layout, scene_id, ingest.limits, store.s3_options).frame
     return ingest_frame(store, frame, ingest)
 
 
-@task(name="reconstruct-scene", task_run_name="scene-{scene_id}", **retry_options({}))
+@task(name="reconstruct-scene", task_run_name="scene-{scene_id}", cache_policy=NO_CACHE, **retry_options({}))
 def reconstruct_scene_task(
     dataset_url: str, layout: str | None, scene_id: str, config: PipelineConfig, store: ArtifactStore
 ) -> SceneWork:
@@ -236,10 +285,9 @@ def reconstruct_scene_task(
     started_at = time.time()
     executor = CountingExecutor()
     try:
-        with s3_options_scope(store.s3_options):
-            # Tagged as the CLI's are, so a failed scene's record says where it stopped.
-            with failing_as("read"):
-                frame = open_dataset(dataset_url, layout, limits=config.ingest.limits).read(scene_id).frame
+        # Tagged as the CLI's are, so a failed scene's record says where it stopped.
+        with failing_as("read"):
+            frame = read_frame(dataset_url, layout, scene_id, config.ingest.limits, store.s3_options).frame
         with failing_as("ingest"):
             frame_ref = ingest_frame(store, frame, config.ingest)
         manifest = reconstruct_scene(frame_ref, config, store, executor, started_at=started_at)
