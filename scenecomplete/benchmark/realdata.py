@@ -305,7 +305,7 @@ def instance_agreement(instance: np.ndarray, predicted: np.ndarray, *, min_iou: 
     unmatched = int(len(predicted))
     if len(predicted):
         matching = match_by_masks(gt, predicted, min_iou=min_iou)
-        for (g, _), score in zip(matching.pairs, matching.scores):
+        for (g, _), score in zip(matching.pairs, matching.scores, strict=True):
             per_instance[g] = score
         unmatched = len(matching.unmatched_recon)
     result.update(mean_iou=float(per_instance.mean()), per_instance=per_instance.tolist(), unmatched_predicted=unmatched)
@@ -314,7 +314,7 @@ def instance_agreement(instance: np.ndarray, predicted: np.ndarray, *, min_iou: 
 
 def foreground_agreement(foreground: np.ndarray, predicted: np.ndarray) -> dict[str, Any]:
     """IoU of the union of ``(R, H, W)`` predicted masks with a ``(H, W)`` foreground mask."""
-    union = predicted.any(axis=0) if len(predicted) else np.zeros(foreground.shape, bool)
+    union = np.any(predicted, axis=0) if len(predicted) else np.zeros(foreground.shape, bool)
     iou = float(mask_iou_matrix(foreground[None], union[None])[0, 0])
     return {"kind": "foreground", "iou": iou, "predicted": int(len(predicted))}
 
@@ -335,7 +335,7 @@ def reference_mask(
         return truth.foreground, "gt_foreground"
     if plane is not None:
         return table_band_mask(depth, intrinsics, plane), "table_band"
-    union = pipeline_masks.any(axis=0) if len(pipeline_masks) else np.zeros(depth.shape, bool)
+    union = np.any(pipeline_masks, axis=0) if len(pipeline_masks) else np.zeros(depth.shape, bool)
     return union, "pipeline_masks"
 
 
