@@ -89,7 +89,7 @@ def read_manifests(
             return error
 
     with ThreadPoolExecutor(max_workers=MANIFEST_READERS) as pool:
-        found = dict(zip(scene_ids, pool.map(read, scene_ids)))
+        found = dict(zip(scene_ids, pool.map(read, scene_ids), strict=True))
     for scene_id, value in found.items():
         if isinstance(value, ArtifactCorrupted):
             logger.warning("scene %s: %s; treating it as not reconstructed", scene_id, value)

@@ -511,7 +511,7 @@ def write_bop_models(root: str, models: dict[int, "trimesh.Trimesh"], names: dic
         )
         lower, upper = np.asarray(mesh_mm.bounds, dtype=np.float64)
         entry: dict[str, Any] = {"diameter": _diameter(mesh_mm.vertices)}
-        for axis, (low, high) in zip("xyz", zip(lower, upper)):
+        for axis, (low, high) in zip("xyz", zip(lower, upper, strict=True), strict=True):
             entry[f"min_{axis}"] = float(low)
             entry[f"size_{axis}"] = float(high - low)
         if obj_id in names:
@@ -629,7 +629,7 @@ def write_bop_frame(
     depth_units = encode_bop_depth(depth_m, depth_scale)
     write_bytes_atomic(join_url(scene_url, "depth", f"{image}.png"), encode_png(depth_units))
     _remove_stale_masks(scene_url, im_id, len(objects))
-    for index, (amodal, visible) in enumerate(zip(amodal_masks, visible_masks)):
+    for index, (amodal, visible) in enumerate(zip(amodal_masks, visible_masks, strict=True)):
         write_bytes_atomic(join_url(scene_url, AMODAL_MASK_FOLDER, _mask_file_name(im_id, index)), encode_png(amodal))
         write_bytes_atomic(join_url(scene_url, VISIBLE_MASK_FOLDER, _mask_file_name(im_id, index)), encode_png(visible))
 
@@ -640,7 +640,7 @@ def write_bop_frame(
         camera_entry["table_plane"] = [*normal.tolist(), float(offset_mm)]
     gt_entries, info_entries = [], []
     has_depth = depth_units > 0
-    for record, amodal, visible in zip(objects, amodal_masks, visible_masks):
+    for record, amodal, visible in zip(objects, amodal_masks, visible_masks, strict=True):
         matrix = record.pose.as_matrix()
         gt_entries.append(
             {

@@ -247,7 +247,7 @@ class GraspNetReader(DatasetReader):
         check_image_size(label, rgb.shape[:2], label_url, rgb_url)
 
         objects = []
-        for instance, (pose, object_id, label_value) in enumerate(zip(meta.poses, meta.object_ids, meta.label_values)):
+        for instance, (pose, object_id, label_value) in enumerate(zip(meta.poses, meta.object_ids, meta.label_values, strict=True)):
             objects.append(
                 GroundTruthObject(
                     object_id=int(object_id),

@@ -322,7 +322,7 @@ def _per_object_rows(
             "cd": per_cd[k] if per_cd else nan,
             "emd": per_emd[k] if per_emd else nan,
         }
-        for k, ((i, j), s, v) in enumerate(zip(matching.pairs, matching.scores, obj_iou))
+        for k, ((i, j), s, v) in enumerate(zip(matching.pairs, matching.scores, obj_iou, strict=True))
     ]
     return {
         "per_object": rows,

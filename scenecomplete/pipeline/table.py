@@ -90,7 +90,7 @@ class Step:
         """The step's inputs by name, from a call's positional and keyword arguments (after store, config)."""
         if len(args) > len(self.inputs):
             raise TypeError(f"the {self.stage} step takes {len(self.inputs)} inputs ({', '.join(self.inputs)}), got {len(args)}")
-        inputs = dict(zip(self.inputs, args))
+        inputs = dict(zip(self.inputs, args, strict=False))
         inputs.update(named)
         missing = [name for name in self.inputs if name not in inputs]
         unknown = [name for name in inputs if name not in self.inputs]

@@ -232,7 +232,7 @@ def select_scene(context: SceneContext, candidates: Sequence[Candidate], config:
     counts = [len(hypotheses[i]) for i in objects]
     if int(np.prod(counts, dtype=np.float64)) <= config.exhaustive_limit:
         choice = max(
-            (dict(zip(objects, combo)) for combo in itertools.product(*(range(n) for n in counts))),
+            (dict(zip(objects, combo, strict=True)) for combo in itertools.product(*(range(n) for n in counts))),
             key=scene.total,
         )
     else:
@@ -270,7 +270,7 @@ def _posterior_weights(
     weights = {}
     for i, group in hypotheses.items():
         keys = [(i, h.candidate.hypothesis_index) for h in group]
-        for key, weight in zip(keys, softmax([scores[k] for k in keys], config.temperature)):
+        for key, weight in zip(keys, softmax([scores[k] for k in keys], config.temperature), strict=True):
             weights[key] = float(weight)
     return weights
 
@@ -301,7 +301,7 @@ def _samples(
     )
     return tuple(
         SceneSample({i: hypotheses[i][c[i]].candidate.hypothesis_index for i in objects}, score, weight)
-        for c, score, weight in zip(drawn.choices, drawn.scores, drawn.weights)
+        for c, score, weight in zip(drawn.choices, drawn.scores, drawn.weights, strict=True)
     )
 
 

@@ -288,7 +288,7 @@ def weights_digest(path: str | os.PathLike[str]) -> str:
         if key in _digests:
             return _digests[key]
     digest = hashlib.sha256()
-    for file, (name, size, _) in zip(files, signature):
+    for file, (name, size, _) in zip(files, signature, strict=True):
         digest.update(f"{name}\0{size}\0".encode())
         with open(file, "rb") as handle:
             if size <= _SMALL_FILE:

@@ -215,7 +215,7 @@ class GroundedSam2Segmenter:
         else:
             masks, mask_scores = np.zeros((0, *frame.shape), bool), np.zeros(0)
         candidates = []
-        for detection, mask, mask_score in zip(detections, masks, mask_scores):
+        for detection, mask, mask_score in zip(detections, masks, mask_scores, strict=True):
             score = detection.score * (float(np.clip(mask_score, 0, 1)) if self.config.score == "box_x_mask" else 1.0)
             candidates.append(
                 Segment(mask=mask, prompt=prompts[detection.prompt_index], score=float(np.clip(score, 0, 1)))

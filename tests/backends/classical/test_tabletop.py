@@ -94,7 +94,7 @@ def test_masks_disjoint_scores_in_range(cluttered):
 
 def test_objects_named_by_colour_and_shape(cluttered):
     scene, analysis = cluttered
-    for truth, primitive in zip(scene.masks, scene.objects):
+    for truth, primitive in zip(scene.masks, scene.objects, strict=True):
         found = max(analysis.objects, key=lambda o: mask_iou(o.mask, truth))
         assert found.colour == primitive.colour_name
     names = {o.name for o in analysis.objects}
