@@ -73,10 +73,11 @@ def _coacd(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["trimesh.Tri
         coacd.Mesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32)),
         threshold=config.concavity,
         max_convex_hull=config.max_hulls,
-        # A reconstruction is closed but not always manifold; "auto" remeshes only when it is not.
-        preprocess_mode="auto",
-        resolution=400,
-        mcts_iterations=20,
+        # CoACD cuts closed manifolds. Its remeshing pre-pass costs up to 15 CPU-s on a 5,000-face
+        # mug, so it runs only for a mesh that is not already closed.
+        preprocess_mode="off" if mesh.is_watertight else "on",
+        resolution=300,
+        mcts_iterations=10,
         mcts_max_depth=2,
         mcts_nodes=10,
         seed=0,

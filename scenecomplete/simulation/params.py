@@ -50,9 +50,9 @@ class ExportParams(BaseModel):
         default="coacd", description="Collision shapes: CoACD parts, V-HACD parts (vhacdx), or one convex hull."
     )
     max_hulls: int = Field(default=8, ge=1, le=64, description="At most this many convex parts per object.")
-    concavity: float = Field(default=0.15, gt=0.0, le=1.0, description="CoACD's concavity threshold (larger: fewer parts).")
+    concavity: float = Field(default=0.2, gt=0.0, le=1.0, description="CoACD's concavity threshold (larger: fewer parts).")
     decimate_faces: int = Field(
-        default=2000, ge=100, description="The decomposition works on the mesh reduced to this many faces."
+        default=800, ge=100, description="The decomposition works on the mesh reduced to this many faces."
     )
     default_density: float = Field(default=500.0, gt=0.0, description="kg/m^3 of an object whose prompt names no known word.")
     densities: dict[str, float] = Field(
