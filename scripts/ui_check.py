@@ -127,7 +127,7 @@ def main() -> int:
             text = page.inner_text("body")
             page.screenshot(path=str(shots / "live-artifact.png"), full_page=True)
             page.goto(f"{base}/runs/flow-run/{flow_run.id}", wait_until="networkidle")
-            page.get_by_role("tab", name="Artifacts").click()
+            page.get_by_text("Artifacts", exact=True).first.click()
             page.wait_for_timeout(3000)
             tab_text = page.inner_text("body")
             page.screenshot(path=str(shots / "flow-run-artifacts.png"), full_page=True)
