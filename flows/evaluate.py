@@ -93,7 +93,7 @@ def _evaluate(
     score = score_scene_task.with_options(**retry_options())
 
     def submit(s: str) -> Any:
-        return score.submit(dataset_url, layout, s, store, list(baselines), metrics)
+        return score.submit(dataset_url, layout, s, store, list(baselines), metrics, config)
 
     def unscored(scene_id: str, failure: SceneFailure) -> str:
         # The scene's reconstruction stands (it is committed); only its scores are missing.

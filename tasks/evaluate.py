@@ -17,17 +17,22 @@ from scenecomplete.benchmark.run import manifest_reconstructions, score_scene
 from scenecomplete.datasets import open_dataset
 from scenecomplete.evaluation import MetricsConfig
 from scenecomplete.model import SceneManifest, SceneSample, SceneStatus
+from scenecomplete.pipeline.config import PipelineConfig, load_pipeline_config
 from scenecomplete.storage import ArtifactStore
 from scenecomplete.storage.s3 import s3_options_scope
 from tasks.retry import retry_options
 
 
 class CommittedReconstruction:
-    """``score_scene``'s pipeline method, answered from a committed manifest."""
+    """``score_scene``'s pipeline method (``benchmark.run.PipelineMethod``'s attributes), answered
+    from a committed manifest made with ``config``."""
 
-    def __init__(self, store: ArtifactStore, manifest: SceneManifest) -> None:
+    def __init__(self, store: ArtifactStore, manifest: SceneManifest, config: PipelineConfig) -> None:
         self.store = store
         self.manifest = manifest
+        self.config = config
+        self.samples = int(getattr(config.stage("select"), "samples", 1))
+        self.last_manifest = manifest
         self.last_timings = {t.stage: t.seconds for t in manifest.timings}
         self.last_hypotheses: list = []
 
@@ -44,9 +49,12 @@ def score_scene_task(
     store: ArtifactStore,
     baselines: Sequence[str],
     metrics: MetricsConfig,
+    config: PipelineConfig | None = None,
 ) -> dict[str, Any] | None:
     """The benchmark record of one scene (JSON), or None when the dataset has no ground truth for it.
 
+    ``config`` is the pipeline the scenes were reconstructed with (default: the classical
+    profile): its simulate and select settings say how the committed scene is scored.
     Retried on storage errors only; a scene whose ground truth is unusable fails at once.
     """
     with s3_options_scope(store.s3_options):  # an s3:// dataset is read with the store's S3 settings
@@ -56,7 +64,7 @@ def score_scene_task(
     manifest = store.read_manifest(scene_id)
     if manifest is None or manifest.status is SceneStatus.FAILED:
         raise LookupError(f"{store.uri(store.scene_key(scene_id, 'manifest.json'))}: no committed reconstruction")
-    pipeline = CommittedReconstruction(store, manifest)
+    pipeline = CommittedReconstruction(store, manifest, config or load_pipeline_config())
     record = score_scene(sample, dataset_url, ["pipeline", *baselines], pipeline, metrics)
     record.pop("_reconstructions", None)
     compute = sum(t.seconds for t in manifest.timings)
