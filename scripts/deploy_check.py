@@ -62,6 +62,13 @@ def _wait_healthy(url: str, timeout: float = 120) -> None:
     raise SystemExit(f"no Prefect server at {url} after {timeout} s")
 
 
+def _start_server(env: dict[str, str], home: Path, port: int) -> subprocess.Popen:
+    return subprocess.Popen(
+        [str(BIN / "prefect"), "server", "start", "--port", str(port)], cwd=home, env=env,
+        stdout=(home / "server.log").open("wb"), stderr=subprocess.STDOUT, start_new_session=True,
+    )
+
+
 def _start_worker(env: dict[str, str], log: Path) -> subprocess.Popen:
     # Its own session: killing the group kills the worker and the flow-run processes it started.
     return subprocess.Popen(
@@ -112,10 +119,7 @@ def main() -> int:
         "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_UI_ENABLED": "false", "PREFECT_LOGGING_LEVEL": "INFO",
     }
     os.environ.update({"PREFECT_HOME": str(home), "PREFECT_API_URL": url})
-    server = subprocess.Popen(
-        [str(BIN / "prefect"), "server", "start", "--port", str(port)], cwd=home, env=env,
-        stdout=(home / "server.log").open("wb"), stderr=subprocess.STDOUT, start_new_session=True,
-    )
+    server = _start_server(env, home, port)
     workers: list[subprocess.Popen] = []
     result: dict[str, object] = {}
     try:
