@@ -279,6 +279,7 @@ class TestGpuSmokeScript:
         assert "git clone https://github.com/NVlabs/FoundationPose" in text
 
     @pytest.mark.slow
+    @pytest.mark.timeout(900)  # ~70 CPU-s; minutes of wall on a loaded machine
     def test_tiny_whole_profile_on_generated_and_real_frames(self, tmp_path, monkeypatch):
         """The whole profile on 3 generated scenes and 3 real frames (the realdata folder, when
         present); one row per stage of the step table; everything under the one output folder."""
