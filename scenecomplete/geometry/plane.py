@@ -136,12 +136,28 @@ def fit_plane_ransac(
         score -= below_penalty * (distances < -below_margin).sum(axis=0)
     best = int(np.argmax(score))
     plane = np.concatenate([normals[best], [offsets[best]]])
+    plane = _refine(points, plane, rng, threshold, viewpoint, refine_steps, refine_sample)
+    inliers = np.abs(signed_distance(points, plane)) < threshold
+    residual = signed_distance(points[inliers], plane)
+    rmse = float(np.sqrt(np.mean(residual**2))) if residual.size else float("inf")
+    return PlaneFit(plane=plane, inliers=inliers, rmse=rmse)
 
-    # Refine on a larger subsample: least squares converges long before all of a frame's points.
+
+def _refine(
+    points: np.ndarray,
+    plane: np.ndarray,
+    rng: np.random.Generator,
+    threshold: float,
+    viewpoint: np.ndarray,
+    steps: int,
+    sample: int,
+) -> np.ndarray:
+    """``plane`` refined ``steps`` times by least squares on its inliers among ``sample`` of the
+    points: least squares converges long before all of a frame's points."""
     refine_points = points
-    if len(points) > refine_sample:
-        refine_points = points[rng.choice(len(points), size=refine_sample, replace=False)]
-    for _ in range(refine_steps):
+    if len(points) > sample:
+        refine_points = points[rng.choice(len(points), size=sample, replace=False)]
+    for _ in range(steps):
         close = np.abs(signed_distance(refine_points, plane)) < threshold
         if close.sum() < 3:
             break
@@ -149,10 +165,7 @@ def fit_plane_ransac(
             plane = orient_plane(fit_plane_lstsq(refine_points[close]), viewpoint)
         except ValueError:
             break
-    inliers = np.abs(signed_distance(points, plane)) < threshold
-    residual = signed_distance(points[inliers], plane)
-    rmse = float(np.sqrt(np.mean(residual**2))) if residual.size else float("inf")
-    return PlaneFit(plane=plane, inliers=inliers, rmse=rmse)
+    return plane
 
 
 def plane_angle_deg(a: np.ndarray, b: np.ndarray) -> float:

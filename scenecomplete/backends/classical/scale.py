@@ -159,11 +159,7 @@ def match_observation_to_render(
     frame = request.context.frame
     visible = request.visible_mask.astype(bool)
     amodal = request.amodal.mask.astype(bool) | visible
-    samples = _erode(visible, config.edge_erosion) & frame.valid_depth
-    if samples.sum() < config.min_matches:
-        samples = visible & frame.valid_depth  # a thin object: keep its edge pixels rather than none
-    if samples.sum() < 3:
-        raise ScaleEstimationError(f"object {request.object_index}: no visible pixels with valid depth")
+    samples = _observed_samples(request, visible, config)
     occluders = _occluders(request, visible)
 
     camera_from_mesh = shape.view_pose.as_matrix()
@@ -222,6 +218,26 @@ def match_observation_to_render(
     )
 
     obs_index, gen_index = _mutual_nearest(observed.descriptors, generated.descriptors, config.max_descriptor_distance)
+    return _lift_pairs(observed, generated, obs_index, gen_index, camera_from_mesh)
+
+
+def _observed_samples(request: GenerationInput, visible: np.ndarray, config: ClassicalScaleConfig) -> np.ndarray:
+    """The visible pixels with valid depth that are described: off the mask's edge, unless a thin
+    object would keep too few (then its edge pixels rather than none)."""
+    frame = request.context.frame
+    samples = _erode(visible, config.edge_erosion) & frame.valid_depth
+    if samples.sum() < config.min_matches:
+        samples = visible & frame.valid_depth
+    if samples.sum() < 3:
+        raise ScaleEstimationError(f"object {request.object_index}: no visible pixels with valid depth")
+    return samples
+
+
+def _lift_pairs(
+    observed: _View, generated: _View, obs_index: np.ndarray, gen_index: np.ndarray, camera_from_mesh: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The matched pixels lifted to 3D: observed in the camera frame, generated in the mesh frame,
+    on the pairs whose depth is valid on both sides."""
     observed_points, obs_valid = lift_pixels(observed.pixels[obs_index], observed.depth, observed.intrinsics)
     generated_points, gen_valid = lift_pixels(generated.pixels[gen_index], generated.depth, generated.intrinsics)
     both = obs_valid & gen_valid
