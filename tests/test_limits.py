@@ -18,13 +18,11 @@ MAX_FUNCTION_LINES = 80
 # Module path -> its present length.
 MODULES_OVER: dict[str, int] = {
     "scenecomplete/benchmark/realdata.py": 677,  # to split: frame truth and scoring / the benchmark run (#14)
-    "scenecomplete/datasets/bop.py": 680,  # to split: the reader / the writer (#14)
 }
 
 # "path::function" -> its present length (a method is named by its function name alone).
 FUNCTIONS_OVER: dict[str, int] = {
     "scenecomplete/backends/classical/register.py::register_mesh": 94,  # (#14)
-    "scenecomplete/backends/classical/scale.py::match_observation_to_render": 82,  # (#14)
     "scenecomplete/backends/classical/shapes/volume.py::observe": 126,  # (#14)
     "scenecomplete/backends/classical/tabletop/analysis.py::_analyze": 85,  # tabletop owner
     "scenecomplete/backends/classical/tabletop/describe.py::shape_name": 88,  # tabletop owner
@@ -32,8 +30,7 @@ FUNCTIONS_OVER: dict[str, int] = {
     "scenecomplete/backends/foundation/stand_ins.py::random_inpainting_pipeline": 108,  # foundation owner
     "scenecomplete/benchmark/realdata.py::evaluate_frame": 107,  # (#14)
     "scenecomplete/benchmark/scenes.py::generate_scene": 122,  # (#14)
-    "scenecomplete/datasets/bop.py::write_bop_frame": 123,  # (#14)
-    "scenecomplete/geometry/plane.py::fit_plane_ransac": 81,  # (#14)
+    "scenecomplete/datasets/bop_write.py::write_bop_frame": 123,  # (#14)
     "scenecomplete/training/lora_train.py::train_lora": 115,  # (#14)
 }
 
