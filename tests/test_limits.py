@@ -17,7 +17,6 @@ MAX_FUNCTION_LINES = 80
 
 # Module path -> its present length.
 MODULES_OVER: dict[str, int] = {
-    "scenecomplete/benchmark/realdata.py": 677,  # to split: frame truth and scoring / the benchmark run (#14)
 }
 
 # "path::function" -> its present length (a method is named by its function name alone).
