@@ -30,7 +30,6 @@ FUNCTIONS_OVER: dict[str, int] = {
     "scenecomplete/benchmark/realdata.py::evaluate_frame": 107,  # (#14)
     "scenecomplete/benchmark/scenes.py::generate_scene": 122,  # (#14)
     "scenecomplete/datasets/bop_write.py::write_bop_frame": 123,  # (#14)
-    "scenecomplete/training/lora_train.py::train_lora": 115,  # (#14)
 }
 
 

@@ -178,7 +178,6 @@ def train_lora(
         The output folder and the per-step losses.
     """
     import torch
-    import torch.nn.functional as F
 
     peft = require("peft", backend="lora_train")
     from diffusers.training_utils import cast_training_params
@@ -211,7 +210,6 @@ def train_lora(
     optimiser = torch.optim.AdamW(trained, lr=settings.learning_rate, weight_decay=settings.weight_decay)
     generator = torch.Generator(device=device).manual_seed(settings.seed)
     order = np.random.default_rng(settings.seed)
-    scaling = vae.config.scaling_factor
     device_type = device.split(":")[0]
     autocast = torch.autocast(device_type=device_type, dtype=dtype, enabled=dtype != torch.float32)
     # float16 activations can underflow small gradients; the scaler keeps them representable.
@@ -220,34 +218,8 @@ def train_lora(
     result = LoraTrainingResult(out=out)
     queue: list[int] = []
     for step in range(settings.steps):
-        batch = []
-        for _ in range(settings.batch_size):
-            if not queue:
-                queue = list(order.permutation(len(samples)))
-            batch.append(samples.load(int(queue.pop())))
-        images = torch.from_numpy(np.stack([b[0] for b in batch])).to(device, dtype)
-        masks = torch.from_numpy(np.stack([b[1] for b in batch])).to(device, dtype)
-        captions = [b[2] for b in batch]
-        with torch.no_grad():
-            latents = vae.encode(images).latent_dist.sample(generator) * scaling
-            masked = vae.encode(images * (masks < 0.5)).latent_dist.sample(generator) * scaling
-            mask_latent = F.interpolate(masks, size=latents.shape[-2:])
-            tokens = tokenizer(
-                captions, padding="max_length", truncation=True, max_length=tokenizer.model_max_length, return_tensors="pt"
-            ).input_ids.to(device)
-            text = text_encoder(tokens)[0]
-            noise = torch.randn(latents.shape, generator=generator, device=device, dtype=latents.dtype)
-            timesteps = torch.randint(
-                0, scheduler.config.num_train_timesteps, (len(batch),), generator=generator, device=device
-            )
-            noisy = scheduler.add_noise(latents, noise, timesteps)
-            if scheduler.config.prediction_type == "v_prediction":
-                target = scheduler.get_velocity(latents, noise, timesteps)
-            else:
-                target = noise
-        with autocast:
-            prediction = unet(torch.cat([noisy, mask_latent, masked], dim=1), timesteps, encoder_hidden_states=text).sample
-        loss = F.mse_loss(prediction.float(), target.float())
+        batch = _draw_batch(samples, queue, order, settings.batch_size)
+        loss = _denoising_loss(parts, batch, generator, device, dtype, autocast)
         grad_scaler.scale(loss).backward()
         grad_scaler.unscale_(optimiser)
         torch.nn.utils.clip_grad_norm_(trained, settings.max_grad_norm)
@@ -266,18 +238,69 @@ def train_lora(
         out, unet_lora_layers=state, unet_lora_adapter_metadata=lora_config.to_dict(), safe_serialization=True
     )
     result.seconds = time.perf_counter() - started
+    _write_record(out, settings, base, Path(data), len(samples), result)
+    log.info("saved the LoRA adapter to %s (%s)", out, LORA_WEIGHT_NAME)
+    return result
+
+
+def _draw_batch(samples: "InpaintingSamples", queue: list[int], order: np.random.Generator, size: int) -> list:
+    """``size`` samples in a shuffled order, shuffled again each time it runs out (``queue`` is
+    consumed and refilled in place)."""
+    batch = []
+    for _ in range(size):
+        if not queue:
+            queue.extend(order.permutation(len(samples)))
+        batch.append(samples.load(int(queue.pop())))
+    return batch
+
+
+def _denoising_loss(parts: dict[str, Any], batch: list, generator: Any, device: str, dtype: Any, autocast: Any) -> Any:
+    """The inpainting UNet's denoising loss on one batch: the image and its masked copy encoded,
+    noise added at random timesteps, the noise (or velocity) predicted from the 9-channel input."""
+    import torch
+    import torch.nn.functional as F
+
+    tokenizer, text_encoder, vae, unet, scheduler = (
+        parts[k] for k in ("tokenizer", "text_encoder", "vae", "unet", "scheduler")
+    )
+    scaling = vae.config.scaling_factor
+    images = torch.from_numpy(np.stack([b[0] for b in batch])).to(device, dtype)
+    masks = torch.from_numpy(np.stack([b[1] for b in batch])).to(device, dtype)
+    captions = [b[2] for b in batch]
+    with torch.no_grad():
+        latents = vae.encode(images).latent_dist.sample(generator) * scaling
+        masked = vae.encode(images * (masks < 0.5)).latent_dist.sample(generator) * scaling
+        mask_latent = F.interpolate(masks, size=latents.shape[-2:])
+        tokens = tokenizer(
+            captions, padding="max_length", truncation=True, max_length=tokenizer.model_max_length, return_tensors="pt"
+        ).input_ids.to(device)
+        text = text_encoder(tokens)[0]
+        noise = torch.randn(latents.shape, generator=generator, device=device, dtype=latents.dtype)
+        timesteps = torch.randint(0, scheduler.config.num_train_timesteps, (len(batch),), generator=generator, device=device)
+        noisy = scheduler.add_noise(latents, noise, timesteps)
+        if scheduler.config.prediction_type == "v_prediction":
+            target = scheduler.get_velocity(latents, noise, timesteps)
+        else:
+            target = noise
+    with autocast:
+        prediction = unet(torch.cat([noisy, mask_latent, masked], dim=1), timesteps, encoder_hidden_states=text).sample
+    return F.mse_loss(prediction.float(), target.float())
+
+
+def _write_record(
+    out: Path, settings: LoraTrainingSettings, base: Path, data: Path, samples: int, result: LoraTrainingResult
+) -> None:
+    """``training.json``: the settings, the base and its digest, the data and the losses."""
     record = {
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(settings).items()},
         "base": str(base),
         "base_digest": weights_digest(base),
-        "data": str(Path(data)),
-        "samples": len(samples),
+        "data": str(data),
+        "samples": samples,
         "losses": result.losses,
         "seconds": result.seconds,
     }
     (out / "training.json").write_text(json.dumps(record, indent=2))
-    log.info("saved the LoRA adapter to %s (%s)", out, LORA_WEIGHT_NAME)
-    return result
 
 
 def main(argv: Sequence[str] | None = None) -> None:
