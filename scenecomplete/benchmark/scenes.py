@@ -319,24 +319,8 @@ def generate_scene(
         n_objects = int(np.random.default_rng([seed, 3]).integers(low, high + 1))
     if n_objects < 1:
         raise ValueError(f"a scene needs at least one object, got n_objects={n_objects}")
-    timings["placement"] = timings["camera"] = 0.0
-    best_layout = None
-    for attempt in range(max(1, config.layout_attempts)):
-        started = time.perf_counter()
-        layout = place_objects(seed, n_objects, config, attempt)
-        timings["placement"] += time.perf_counter() - started
-        started = time.perf_counter()
-        least_visible, layout_raycaster, layout_camera, layout_table = choose_camera(
-            layout, intrinsics, config, seed, attempt
-        )
-        timings["camera"] += time.perf_counter() - started
-        if best_layout is None or least_visible > best_layout[0]:
-            best_layout = (least_visible, layout, layout_raycaster, layout_camera, layout_table)
-        if least_visible >= config.min_visible_fraction:
-            break
-    assert best_layout is not None
-    _, placements, raycaster, (camera_to_world, elevation, azimuth, distance, target), (view_kind, table_to_world) = (
-        best_layout
+    placements, raycaster, (camera_to_world, elevation, azimuth, distance, target), (view_kind, table_to_world) = (
+        _best_layout(seed, n_objects, config, intrinsics, timings)
     )
 
     started = time.perf_counter()
@@ -344,13 +328,7 @@ def generate_scene(
     colour_names = list(PALETTE)
     picks = colour_rng.permutation(len(colour_names))
     colours = [colour_names[picks[i % len(colour_names)]] for i in range(len(placements))]
-    textures = None
-    if config.appearance == "printed":
-        # Its own generator per object: the flat colours and the table above do not move.
-        textures = [
-            printed_texture(object_body(name).mesh.bounds, transform, PALETTE[colour], np.random.default_rng([seed, 6, index]))
-            for index, ((name, transform, _), colour) in enumerate(zip(placements, colours, strict=True))
-        ]
+    textures = _printed_textures(placements, colours, seed) if config.appearance == "printed" else None
     view = render_scene(
         raycaster,
         camera_to_world,
@@ -362,31 +340,10 @@ def generate_scene(
     timings["render"] = time.perf_counter() - started
 
     started = time.perf_counter()
-    noise_rng = np.random.default_rng([seed, 4])
-    depth = apply_depth_noise(view.depth, view.normals, intrinsics, noise_rng, config.noise)
-    rgb = view.rgb
-    if config.rgb_noise_sigma > 0:
-        noisy = rgb.astype(np.float64) + noise_rng.normal(0.0, config.rgb_noise_sigma, size=rgb.shape)
-        rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    depth, rgb = _sensor_noise(view, intrinsics, seed, config)
     timings["noise"] = time.perf_counter() - started
 
-    world_to_camera = rigid_inverse(camera_to_world)
-    objects = tuple(
-        SceneObject(
-            name=name,
-            obj_id=ycb_obj_id(name),
-            category=ycb_category(name),
-            colour_name=colour,
-            colour_rgb=PALETTE[colour],
-            object_to_world=transform,
-            pose=Pose.from_matrix(world_to_camera @ transform),
-            supported_by=supported_by,
-            visible_mask=view.visible_masks[index],
-            amodal_mask=view.amodal_masks[index],
-            visible_fraction=float(view.visible_fractions[index]),
-        )
-        for index, ((name, transform, supported_by), colour) in enumerate(zip(placements, colours, strict=True))
-    )
+    objects = _scene_objects(placements, colours, view, rigid_inverse(camera_to_world))
     for array in (rgb, depth, view.depth, view.normals, view.instance, view.visible_masks, view.amodal_masks):
         array.setflags(write=False)  # ground truth is shared by reference; nobody edits it
     return GeneratedScene(
@@ -409,6 +366,67 @@ def generate_scene(
         camera_view=view_kind,
         appearance=config.appearance,
         table_to_world=table_to_world,
+    )
+
+
+def _sensor_noise(view: Any, intrinsics: CameraIntrinsics, seed: int, config: SceneConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Step 5 of the module docstring: the noisy depth and, with ``rgb_noise_sigma``, noisy colour."""
+    noise_rng = np.random.default_rng([seed, 4])
+    depth = apply_depth_noise(view.depth, view.normals, intrinsics, noise_rng, config.noise)
+    rgb = view.rgb
+    if config.rgb_noise_sigma > 0:
+        noisy = rgb.astype(np.float64) + noise_rng.normal(0.0, config.rgb_noise_sigma, size=rgb.shape)
+        rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    return depth, rgb
+
+
+def _printed_textures(placements: list, colours: list[str], seed: int) -> list:
+    """Each object's print; its own generator per object, so the flat colours and the table do not move."""
+    return [
+        printed_texture(object_body(name).mesh.bounds, transform, PALETTE[colour], np.random.default_rng([seed, 6, index]))
+        for index, ((name, transform, _), colour) in enumerate(zip(placements, colours, strict=True))
+    ]
+
+
+def _best_layout(seed: int, n_objects: int, config: SceneConfig, intrinsics: CameraIntrinsics, timings: dict[str, float]):
+    """Steps 1-3 of the module docstring, retried: the first layout whose camera sees every object
+    enough, else the one whose least visible object is seen most. Adds to ``timings``."""
+    timings["placement"] = timings["camera"] = 0.0
+    best_layout = None
+    for attempt in range(max(1, config.layout_attempts)):
+        started = time.perf_counter()
+        layout = place_objects(seed, n_objects, config, attempt)
+        timings["placement"] += time.perf_counter() - started
+        started = time.perf_counter()
+        least_visible, layout_raycaster, layout_camera, layout_table = choose_camera(
+            layout, intrinsics, config, seed, attempt
+        )
+        timings["camera"] += time.perf_counter() - started
+        if best_layout is None or least_visible > best_layout[0]:
+            best_layout = (least_visible, layout, layout_raycaster, layout_camera, layout_table)
+        if least_visible >= config.min_visible_fraction:
+            break
+    assert best_layout is not None
+    return best_layout[1:]
+
+
+def _scene_objects(placements: list, colours: list[str], view: Any, world_to_camera: np.ndarray) -> tuple[SceneObject, ...]:
+    """The objects' ground truth: names, colours, poses and the rendered masks."""
+    return tuple(
+        SceneObject(
+            name=name,
+            obj_id=ycb_obj_id(name),
+            category=ycb_category(name),
+            colour_name=colour,
+            colour_rgb=PALETTE[colour],
+            object_to_world=transform,
+            pose=Pose.from_matrix(world_to_camera @ transform),
+            supported_by=supported_by,
+            visible_mask=view.visible_masks[index],
+            amodal_mask=view.amodal_masks[index],
+            visible_fraction=float(view.visible_fractions[index]),
+        )
+        for index, ((name, transform, supported_by), colour) in enumerate(zip(placements, colours, strict=True))
     )
 
 
