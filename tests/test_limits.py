@@ -28,7 +28,6 @@ FUNCTIONS_OVER: dict[str, int] = {
     "scenecomplete/backends/classical/tabletop/support.py::find_table": 87,  # tabletop owner
     "scenecomplete/backends/foundation/stand_ins.py::random_inpainting_pipeline": 108,  # foundation owner
     "scenecomplete/benchmark/realdata.py::evaluate_frame": 107,  # (#14)
-    "scenecomplete/datasets/bop_write.py::write_bop_frame": 123,  # (#14)
 }
 
 

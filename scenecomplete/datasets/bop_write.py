@@ -212,38 +212,12 @@ def write_bop_frame(
         if not (_is_int(number) or isinstance(number, np.integer)) or not 0 <= int(number) <= 999_999:
             raise ValueError(f"{label} must be an integer in 0..999999, got {number!r}")
     scene, im_id = int(scene), int(im_id)
-    rgb = np.asarray(rgb)
-    depth_m = np.asarray(depth_m)
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    if depth_m.shape != rgb.shape[:2]:
-        raise ValueError(f"depth shape {depth_m.shape} does not match the RGB image's {rgb.shape[:2]}")
-    if np.any(depth_m < 0):
-        raise ValueError("depth has negative values")
-    if intrinsics.shape != depth_m.shape:
-        raise ValueError(
-            f"intrinsics are for a {intrinsics.width}x{intrinsics.height} image, got {rgb.shape[1]}x{rgb.shape[0]}"
-        )
-    if not (math.isfinite(depth_scale) and depth_scale > 0):
-        raise ValueError(f"depth_scale must be positive, got {depth_scale}")
+    rgb, depth_m = _checked_image(rgb, depth_m, intrinsics, depth_scale)
     if table_plane is not None:
         table_plane = np.asarray(table_plane, dtype=np.float64).reshape(-1)
         if table_plane.size != 4 or not np.all(np.isfinite(table_plane)) or np.linalg.norm(table_plane[:3]) < 1e-9:
             raise ValueError(f"table_plane must be 4 finite numbers with a non-zero normal, got {table_plane}")
-    amodal_masks, visible_masks = [], []
-    for index, record in enumerate(objects):
-        _check_obj_id(record.obj_id)
-        amodal = np.asarray(record.amodal_mask).astype(bool)
-        visible = np.asarray(record.visible_mask).astype(bool)
-        for kind, mask in (("amodal", amodal), ("visible", visible)):
-            if mask.shape != depth_m.shape:
-                raise ValueError(
-                    f"object {index}: {kind} mask shape {mask.shape} does not match the image's {depth_m.shape}"
-                )
-        if np.any(visible & ~amodal):
-            raise ValueError(f"object {index}: visible mask has pixels outside its amodal mask")
-        amodal_masks.append(amodal)
-        visible_masks.append(visible)
+    amodal_masks, visible_masks = _checked_masks(objects, depth_m.shape)
 
     scene_url = join_url(root, split, f"{scene:06d}")
     image = f"{im_id:06d}"
@@ -259,8 +233,61 @@ def write_bop_frame(
         normal = table_plane[:3] / np.linalg.norm(table_plane[:3])
         offset_mm = table_plane[3] / np.linalg.norm(table_plane[:3]) * 1000.0
         camera_entry["table_plane"] = [*normal.tolist(), float(offset_mm)]
-    gt_entries, info_entries = [], []
-    has_depth = depth_units > 0
+    gt_entries, info_entries = _annotations(objects, amodal_masks, visible_masks, depth_units > 0)
+    for file_name, entry in ((GT_INFO_FILE, info_entries), (GT_FILE, gt_entries), (CAMERA_FILE, camera_entry)):
+        url = join_url(scene_url, file_name)
+        document = _read_json_object(url)
+        document[str(im_id)] = entry
+        write_bytes_atomic(url, _encode_bop_json(document))
+    write_bytes_atomic(join_url(scene_url, "rgb", f"{image}.png"), encode_png(rgb))
+
+
+def _checked_image(
+    rgb: np.ndarray, depth_m: np.ndarray, intrinsics: CameraIntrinsics, depth_scale: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The colour and depth images as arrays, checked against each other and the intrinsics."""
+    rgb = np.asarray(rgb)
+    depth_m = np.asarray(depth_m)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    if depth_m.shape != rgb.shape[:2]:
+        raise ValueError(f"depth shape {depth_m.shape} does not match the RGB image's {rgb.shape[:2]}")
+    if np.any(depth_m < 0):
+        raise ValueError("depth has negative values")
+    if intrinsics.shape != depth_m.shape:
+        raise ValueError(
+            f"intrinsics are for a {intrinsics.width}x{intrinsics.height} image, got {rgb.shape[1]}x{rgb.shape[0]}"
+        )
+    if not (math.isfinite(depth_scale) and depth_scale > 0):
+        raise ValueError(f"depth_scale must be positive, got {depth_scale}")
+    return rgb, depth_m
+
+
+def _checked_masks(objects: list[BopObjectRecord], shape: tuple[int, ...]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Each object's amodal and visible masks as bool arrays, checked against the image and each other."""
+    amodal_masks, visible_masks = [], []
+    for index, record in enumerate(objects):
+        _check_obj_id(record.obj_id)
+        amodal = np.asarray(record.amodal_mask).astype(bool)
+        visible = np.asarray(record.visible_mask).astype(bool)
+        for kind, mask in (("amodal", amodal), ("visible", visible)):
+            if mask.shape != shape:
+                raise ValueError(
+                    f"object {index}: {kind} mask shape {mask.shape} does not match the image's {shape}"
+                )
+        if np.any(visible & ~amodal):
+            raise ValueError(f"object {index}: visible mask has pixels outside its amodal mask")
+        amodal_masks.append(amodal)
+        visible_masks.append(visible)
+    return amodal_masks, visible_masks
+
+
+def _annotations(
+    objects: list[BopObjectRecord], amodal_masks: list[np.ndarray], visible_masks: list[np.ndarray], has_depth: np.ndarray
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The frame's ``scene_gt`` entries (poses in millimetres) and ``scene_gt_info`` entries (boxes, pixel counts)."""
+    gt_entries: list[dict[str, Any]] = []
+    info_entries: list[dict[str, Any]] = []
     for record, amodal, visible in zip(objects, amodal_masks, visible_masks, strict=True):
         matrix = record.pose.as_matrix()
         gt_entries.append(
@@ -282,12 +309,7 @@ def write_bop_frame(
                 "visib_fract": count_visible / count_all if count_all else 0.0,
             }
         )
-    for file_name, entry in ((GT_INFO_FILE, info_entries), (GT_FILE, gt_entries), (CAMERA_FILE, camera_entry)):
-        url = join_url(scene_url, file_name)
-        document = _read_json_object(url)
-        document[str(im_id)] = entry
-        write_bytes_atomic(url, _encode_bop_json(document))
-    write_bytes_atomic(join_url(scene_url, "rgb", f"{image}.png"), encode_png(rgb))
+    return gt_entries, info_entries
 
 
 def _remove_stale_masks(scene_url: str, im_id: int, object_count: int) -> None:
