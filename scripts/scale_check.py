@@ -117,7 +117,9 @@ def main() -> int:
             # Warm: the first flow of a process imports and connects; that is not per-scene cost.
             reconstruct_dataset(dataset, f"s3://{bucket}/warm", scene_ids=["scene00000"], config=config)
             ids = [f"scene{i:05d}" for i in range(min(args.overhead_scenes, args.scenes))]
-            flow_wall = _timed(lambda: reconstruct_dataset(dataset, f"s3://{bucket}/overhead-flow", scene_ids=ids, config=config, max_in_flight=8))
+            flow_wall = _timed(lambda: reconstruct_dataset(
+                dataset, f"s3://{bucket}/overhead-flow", scene_ids=ids, config=config, max_in_flight=8, return_state=True
+            ))
             local_wall = in_process(dataset, f"s3://{bucket}/overhead-local", ids, config)
             result.update(
                 overhead_scenes=len(ids), overhead_flow_s=round(flow_wall, 1), overhead_in_process_s=round(local_wall, 1),
@@ -129,7 +131,10 @@ def main() -> int:
 
             def full():
                 nonlocal summary
-                summary = reconstruct_dataset(dataset, out, config=config, max_in_flight=16)
+                # A failed scene makes the run Failed; its summary is still the state's data.
+                summary = reconstruct_dataset(dataset, out, config=config, max_in_flight=16, return_state=True).result(
+                    raise_on_failure=False
+                )
 
             result["full_s"] = round(_timed(full), 1)
             result.update(full_load=os.getloadavg()[0], full_message=summary.message(), peak_mb_after_full=round(peak_mb()),
@@ -139,7 +144,9 @@ def main() -> int:
 
             def again():
                 nonlocal summary
-                summary = reconstruct_dataset(dataset, out, config=config, max_in_flight=16)
+                summary = reconstruct_dataset(dataset, out, config=config, max_in_flight=16, return_state=True).result(
+                    raise_on_failure=False
+                )
 
             result["noop_rerun_s"] = round(_timed(again), 1)
             result.update(noop_load=os.getloadavg()[0], noop_message=summary.message(), peak_mb=round(peak_mb()))
