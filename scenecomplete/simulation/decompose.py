@@ -9,6 +9,7 @@ switch to another method.
 
 from __future__ import annotations
 
+import threading
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -19,6 +20,10 @@ if TYPE_CHECKING:
     import trimesh
 
     from scenecomplete.simulation.params import ExportParams
+
+_COACD_LOCK = threading.Lock()
+"""CoACD is not thread-safe: two calls at once abort the process (its logger is created per call
+under one global name), and a dataset runs scenes on threads. Calls take turns."""
 
 MIN_PART_VOLUME_FRACTION = 1e-3
 """Parts smaller than this share of the object's hull volume are dropped: a sliver a simulator
@@ -68,8 +73,14 @@ def _coacd(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["trimesh.Tri
         ) from error
     import trimesh
 
-    coacd.set_log_level("error")
-    pieces = coacd.run_coacd(
+    with _COACD_LOCK:
+        coacd.set_log_level("error")
+        pieces = _run_coacd(coacd, mesh, config)
+    return [trimesh.Trimesh(vertices, faces, process=True).convex_hull for vertices, faces in pieces]
+
+
+def _run_coacd(coacd, mesh: "trimesh.Trimesh", config: "ExportParams") -> list:
+    return coacd.run_coacd(
         coacd.Mesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32)),
         threshold=config.concavity,
         max_convex_hull=config.max_hulls,
@@ -82,7 +93,6 @@ def _coacd(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["trimesh.Tri
         mcts_nodes=10,
         seed=0,
     )
-    return [trimesh.Trimesh(vertices, faces, process=True).convex_hull for vertices, faces in pieces]
 
 
 def _vhacd(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["trimesh.Trimesh"]:

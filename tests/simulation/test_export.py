@@ -121,3 +121,23 @@ def test_collision_parts_are_bounded_and_convex():
     assert all(part.is_convex for part in parts)
     assert sum(part.volume for part in parts) < 0.8 * shape.convex_hull.volume
     assert len(collision_parts(shape, CONFIG.model_copy(update={"decomposition": "convex_hull"}))) == 1
+
+
+def test_decompositions_on_two_threads_at_once_do_not_abort_the_process():
+    # CoACD aborts the whole process when two calls overlap; a dataset runs scenes on threads.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = (
+        "from concurrent.futures import ThreadPoolExecutor\n"
+        "import trimesh\n"
+        "from scenecomplete.simulation import MujocoExportConfig\n"
+        "from scenecomplete.simulation.decompose import collision_parts\n"
+        "shape = trimesh.boolean.union([trimesh.creation.box((0.1, 0.02, 0.02)), trimesh.creation.box((0.02, 0.02, 0.1))])\n"
+        "with ThreadPoolExecutor(2) as pool:\n"
+        "    print(list(pool.map(lambda _: len(collision_parts(shape, MujocoExportConfig())), range(4))))\n"
+    )
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-2000:]
