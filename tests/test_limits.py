@@ -23,9 +23,6 @@ MODULES_OVER: dict[str, int] = {
 FUNCTIONS_OVER: dict[str, int] = {
     "scenecomplete/backends/classical/register.py::register_mesh": 94,  # (#14)
     "scenecomplete/backends/classical/shapes/volume.py::observe": 126,  # (#14)
-    "scenecomplete/backends/classical/tabletop/analysis.py::_analyze": 85,  # tabletop owner
-    "scenecomplete/backends/classical/tabletop/describe.py::shape_name": 88,  # tabletop owner
-    "scenecomplete/backends/classical/tabletop/support.py::find_table": 87,  # tabletop owner
     "scenecomplete/backends/foundation/stand_ins.py::random_inpainting_pipeline": 108,  # foundation owner
     "scenecomplete/benchmark/realdata.py::evaluate_frame": 107,  # (#14)
 }

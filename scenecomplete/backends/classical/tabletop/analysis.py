@@ -181,14 +181,18 @@ def _over_segment(
     return labels, normals, jump, concave
 
 
-def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarray] | None) -> TabletopAnalysis:
-    """:func:`analyze_tabletop` at the frame's own resolution."""
-    height_px, width_px = frame.shape
-    image_area = height_px * width_px
-    valid, depth, points = _points_in_workspace(frame, params)
-    if params.workspace_box is not None and not valid.any():
-        return TabletopAnalysis(table_plane=None, objects=[], message="no depth inside the workspace box")
-
+def _table_and_foreground(
+    frame: RGBDFrame,
+    valid: np.ndarray,
+    depth: np.ndarray,
+    points: np.ndarray,
+    rgb_blur: np.ndarray,
+    colour_edge: np.ndarray,
+    params: TabletopParams,
+) -> tuple[np.ndarray | None, str, np.ndarray | None, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The table plane (or None) with its note, each pixel's height above it (None without
+    one), and the ``(H, W)`` bool layers of :func:`foreground_on_table` (without a table: all
+    valid pixels are foreground and within the table, none are table or unlike it)."""
     # The table check needs normals of every surface; at half resolution they are cheap enough.
     coarse_valid = valid[::2, ::2]
     coarse_normals, _ = surface_normals(points[::2, ::2], coarse_valid, max(1, params.normal_radius // 2))
@@ -196,10 +200,6 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
     plane, plane_note = find_table(
         points[valid], points[::2, ::2][coarse_valid], coarse_normals[coarse_valid], pixel_area, params
     )
-    # Colour statistics on a 5x5 blur (noise); colour edges on a 3x3 one (sharper).
-    rgb_blur = cv2.GaussianBlur(frame.rgb, (5, 5), 0)
-    lab_sharp = cv2.cvtColor(cv2.GaussianBlur(frame.rgb, (3, 3), 0).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
-    colour_edge = colour_edges(lab_sharp, params.colour_edge)
     if plane is not None:
         height = signed_distance(points.reshape(-1, 3), plane).reshape(depth.shape).astype(np.float32)
         height[~valid] = 0.0
@@ -212,6 +212,24 @@ def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarr
         table_pixels = unlike_table = np.zeros_like(valid)
     # Specks far from everything would only widen the crop below; they are noise.
     foreground = label_components(foreground, min_pixels=12, connectivity=8) > 0
+    return plane, plane_note, height, foreground, table_pixels, unlike_table, within_table
+
+
+def _analyze(frame: RGBDFrame, params: TabletopParams, trace: dict[str, np.ndarray] | None) -> TabletopAnalysis:
+    """:func:`analyze_tabletop` at the frame's own resolution."""
+    height_px, width_px = frame.shape
+    image_area = height_px * width_px
+    valid, depth, points = _points_in_workspace(frame, params)
+    if params.workspace_box is not None and not valid.any():
+        return TabletopAnalysis(table_plane=None, objects=[], message="no depth inside the workspace box")
+
+    # Colour statistics on a 5x5 blur (noise); colour edges on a 3x3 one (sharper).
+    rgb_blur = cv2.GaussianBlur(frame.rgb, (5, 5), 0)
+    lab_sharp = cv2.cvtColor(cv2.GaussianBlur(frame.rgb, (3, 3), 0).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+    colour_edge = colour_edges(lab_sharp, params.colour_edge)
+    plane, plane_note, height, foreground, table_pixels, unlike_table, within_table = _table_and_foreground(
+        frame, valid, depth, points, rgb_blur, colour_edge, params
+    )
 
     nothing = f"{plane_note}; nothing stands on the table" if plane is not None else f"{plane_note}; no object found"
     if not foreground.any():

@@ -105,33 +105,57 @@ def shape_name(points: np.ndarray, normals: np.ndarray, plane: np.ndarray | None
         return "object", np.zeros(3)
     if len(points) > 3000:  # a deterministic subsample: the fits do not need every pixel
         points = points[:: len(points) // 3000]
-    if plane is not None:
-        up = plane[:3]
-        heights = points @ up + plane[3]
-        flat = points - np.outer(points @ up, up)
-        centred = flat - flat.mean(axis=0)
-        _, _, vt = np.linalg.svd(centred, full_matrices=False)
-        along = centred @ vt[:2].T  # (N, 2) footprint coordinates, major axis first
-        lo, hi = np.percentile(along, [2, 98], axis=0)
-        footprint = hi - lo
-        extent = np.array([footprint[0], footprint[1], np.percentile(heights, 98)])
-    else:
-        centred = points - points.mean(axis=0)
-        _, _, vt = np.linalg.svd(centred, full_matrices=False)
-        lo, hi = np.percentile(centred @ vt.T, [2, 98], axis=0)
-        extent = hi - lo
+    extent, heights, along = _extents(points, plane)
     dims = np.sort(extent)[::-1]
     if plane is not None and extent[2] < 0.35 * extent[0] and extent[2] < 0.04:
         return "flat object", extent
     if dims[0] > 2.5 * dims[1]:
         return "elongated object", extent
-    usable = np.linalg.norm(normals, axis=1) > 0.5
-    n = normals[usable]
+    n = normals[np.linalg.norm(normals, axis=1) > 0.5]
     if len(n) < 20:
         return "object", extent
-    # Share of normals within 12 degrees of one of three dominant directions (greedy modes).
+    if _facing_three_ways(n) > 0.75:
+        return "box", extent
+    name = _best_primitive(points, plane, extent, heights, along)
+    if name is not None:
+        return name, extent
+    # No primitive fits well (a leaning or partly hidden object): normals that all lie near one
+    # great circle (perpendicular to one axis) still say "cylinder".
+    side_normals = n if plane is None else n[np.abs(n @ plane[:3]) < np.cos(np.radians(25.0))]
+    if len(side_normals) >= 20:
+        moments = np.linalg.eigvalsh(side_normals.T @ side_normals / len(side_normals))  # ascending
+        if moments[0] < 0.12 * moments[2]:
+            return "cylinder", extent
+    return "object", extent
+
+
+def _extents(
+    points: np.ndarray, plane: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """The ``(3,)`` extents of ``(N, 3)`` points (2nd-98th percentile), with each point's height
+    above the table and ``(N, 2)`` footprint coordinates (major axis first) when there is a
+    table ``plane``; by 3D PCA, and None for both, without one."""
+    if plane is None:
+        centred = points - points.mean(axis=0)
+        _, _, vt = np.linalg.svd(centred, full_matrices=False)
+        lo, hi = np.percentile(centred @ vt.T, [2, 98], axis=0)
+        return hi - lo, None, None
+    up = plane[:3]
+    heights = points @ up + plane[3]
+    flat = points - np.outer(points @ up, up)
+    centred = flat - flat.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    along = centred @ vt[:2].T
+    lo, hi = np.percentile(along, [2, 98], axis=0)
+    footprint = hi - lo
+    return np.array([footprint[0], footprint[1], np.percentile(heights, 98)]), heights, along
+
+
+def _facing_three_ways(normals: np.ndarray) -> float:
+    """Share of the ``(M, 3)`` unit normals within 12 degrees of one of three dominant
+    directions (greedy modes): a box's faces."""
     cos_tol = np.cos(np.radians(12.0))
-    sample = n[:: max(1, len(n) // 400)]  # a deterministic subsample keeps this O(N)
+    sample = normals[:: max(1, len(normals) // 400)]  # a deterministic subsample keeps this O(N)
     remaining = np.ones(len(sample), bool)
     covered = 0
     for _ in range(3):
@@ -143,16 +167,25 @@ def shape_name(points: np.ndarray, normals: np.ndarray, plane: np.ndarray | None
         members = (sample @ candidates[best]) > cos_tol
         covered += int((members & remaining).sum())
         remaining &= ~members
-    if covered / len(sample) > 0.75:
-        return "box", extent
+    return covered / len(sample)
 
-    # Curved: which primitive explains the visible surface best, relative to its size.
-    largest = float(dims[0])
+
+def _best_primitive(
+    points: np.ndarray,
+    plane: np.ndarray | None,
+    extent: np.ndarray,
+    heights: np.ndarray | None,
+    along: np.ndarray | None,
+) -> str | None:
+    """"round object" or "cylinder", whichever primitive explains the visible surface best
+    relative to its size (a sphere; a standing can's wall as a circle in the footprint; a lying
+    cylinder as a circle across the footprint's long axis), or None if none fits well enough."""
+    largest = float(np.max(extent))
     fits: dict[str, float] = {}
     _, radius, rms = fit_sphere(points)
     if 0.25 * largest <= radius <= 0.8 * largest:
         fits["round object"] = rms / radius
-    if plane is not None:
+    if plane is not None and heights is not None and along is not None:
         # The wall of a standing can, without its top cap (the points at its full height).
         side = heights < extent[2] - max(0.01, 0.1 * extent[2])
         if side.sum() >= 10:
@@ -164,16 +197,7 @@ def shape_name(points: np.ndarray, normals: np.ndarray, plane: np.ndarray | None
         if 0 < radius <= 0.8 * max(extent[1], extent[2]) and extent[0] > 1.3 * 2 * radius:
             fits["cylinder"] = min(fits.get("cylinder", np.inf), rms / radius)
     name = min(fits, key=fits.__getitem__) if fits else None
-    if name is not None and fits[name] < 0.12:
-        return name, extent
-    # No primitive fits well (a leaning or partly hidden object): normals that all lie near one
-    # great circle (perpendicular to one axis) still say "cylinder".
-    side_normals = n if plane is None else n[np.abs(n @ plane[:3]) < np.cos(np.radians(25.0))]
-    if len(side_normals) >= 20:
-        moments = np.linalg.eigvalsh(side_normals.T @ side_normals / len(side_normals))  # ascending
-        if moments[0] < 0.12 * moments[2]:
-            return "cylinder", extent
-    return "object", extent
+    return name if name is not None and fits[name] < 0.12 else None
 
 
 def describe_objects(

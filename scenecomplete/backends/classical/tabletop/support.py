@@ -45,6 +45,51 @@ def find_table(
     """
     if len(points) < 100:
         return None, f"no table plane: only {len(points)} pixels have depth"
+    candidates = _plane_candidates(points, check_points, check_normals, pixel_area, params)
+    cos_tolerance = np.cos(np.radians(params.plane_normal_tolerance_deg))
+    flat = [c for c in candidates if c.agreeing >= 0.5]
+    largest = candidates[0]
+    base = largest if flat and flat[0] is largest and largest.fraction >= params.min_plane_fraction else None
+    if base is None:
+        if largest.fraction < params.min_plane_fraction:
+            return None, (
+                f"no table plane: the largest plane covers {largest.fraction:.0%} of the depth pixels "
+                f"(needs {params.min_plane_fraction:.0%})"
+            )
+        return None, (
+            f"no table plane: the largest plane ({largest.fraction:.0%} of the depth pixels) is not a flat "
+            f"surface (only {largest.agreeing:.0%} of its points have normals within "
+            f"{params.plane_normal_tolerance_deg:g} degrees)"
+        )
+    above = [
+        c
+        for c in flat
+        if c is not base
+        and c.plane[:3] @ base.plane[:3] > cos_tolerance
+        and c.area >= params.min_support_area
+        # A table over the floor, not the tops of the objects standing on the larger plane.
+        and base.plane[3] - c.plane[3] >= params.min_support_rise
+    ]
+    if above:
+        table = max(above, key=lambda c: c.area)
+        rise = base.plane[3] - table.plane[3]
+        return table.plane, (
+            f"table plane covers {table.fraction:.0%} of the depth pixels ({table.area:.2f} m2, "
+            f"{rise:.2f} m above a larger plane)"
+        )
+    return base.plane, f"table plane covers {base.fraction:.0%} of the depth pixels"
+
+
+def _plane_candidates(
+    points: np.ndarray,
+    check_points: np.ndarray,
+    check_normals: np.ndarray,
+    pixel_area: np.ndarray,
+    params: TabletopParams,
+) -> list[_PlaneCandidate]:
+    """The planes of :func:`find_table`'s arguments, largest first, each found by RANSAC on
+    the points the earlier ones left, with the share of their points whose normals agree
+    with them and the area they cover (m^2)."""
     rng = np.random.default_rng(params.seed)
     # The inlier band follows the sensor's noise at the frame's typical depth.
     threshold = max(params.plane_threshold, 4.0 * float(noise_sigma(np.median(points[:, 2]), params)))
@@ -79,37 +124,7 @@ def find_table(
         candidates.append(_PlaneCandidate(fit.plane, fraction, agreeing, area))
         remaining &= np.abs(distance) >= 2 * threshold
 
-    flat = [c for c in candidates if c.agreeing >= 0.5]
-    largest = candidates[0]
-    base = largest if flat and flat[0] is largest and largest.fraction >= params.min_plane_fraction else None
-    if base is None:
-        if largest.fraction < params.min_plane_fraction:
-            return None, (
-                f"no table plane: the largest plane covers {largest.fraction:.0%} of the depth pixels "
-                f"(needs {params.min_plane_fraction:.0%})"
-            )
-        return None, (
-            f"no table plane: the largest plane ({largest.fraction:.0%} of the depth pixels) is not a flat "
-            f"surface (only {largest.agreeing:.0%} of its points have normals within "
-            f"{params.plane_normal_tolerance_deg:g} degrees)"
-        )
-    above = [
-        c
-        for c in flat
-        if c is not base
-        and c.plane[:3] @ base.plane[:3] > cos_tolerance
-        and c.area >= params.min_support_area
-        # A table over the floor, not the tops of the objects standing on the larger plane.
-        and base.plane[3] - c.plane[3] >= params.min_support_rise
-    ]
-    if above:
-        table = max(above, key=lambda c: c.area)
-        rise = base.plane[3] - table.plane[3]
-        return table.plane, (
-            f"table plane covers {table.fraction:.0%} of the depth pixels ({table.area:.2f} m2, "
-            f"{rise:.2f} m above a larger plane)"
-        )
-    return base.plane, f"table plane covers {base.fraction:.0%} of the depth pixels"
+    return candidates
 
 
 def foreground_on_table(
