@@ -324,7 +324,7 @@ def test_ray_reach_limits_thin_parts_only_inside_the_object():
 
 
 def test_only_a_neighbour_no_taller_than_the_object_can_carry_it():
-    from scenecomplete.backends.classical.shapes.volume import _could_carry
+    from scenecomplete.backends.classical.shapes.floor import _could_carry
 
     rng = np.random.default_rng(0)
     flat_box = np.column_stack([rng.uniform(0, 0.1, 500), rng.uniform(0, 0.08, 500), rng.uniform(0.03, 0.04, 500)])

@@ -19,44 +19,12 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
+from scenecomplete.backends.classical.shapes.floor import floor_heights
 from scenecomplete.backends.classical.shapes.freespace import FreeSpace
+from scenecomplete.backends.classical.shapes.grid import VoxelGrid as VoxelGrid
 from scenecomplete.backends.classical.shapes.support import SupportFrame, support_frame
 from scenecomplete.backends.classical.shapes.thickness import beyond_reach, reach_ratio
 from scenecomplete.errors import LimitExceeded
-
-
-@dataclass(frozen=True, eq=False)
-class VoxelGrid:
-    """An axis-aligned voxel grid in the support frame.
-
-    Attributes:
-        origin: ``(3,)`` frame coordinates of the centre of voxel ``(0, 0, 0)``, metres.
-        voxel: edge length, metres.
-        shape: ``(nx, ny, nz)``.
-    """
-
-    origin: np.ndarray
-    voxel: float
-    shape: tuple[int, int, int]
-
-    def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Voxel-centre coordinates along x, y and z, ``(nx,)``, ``(ny,)``, ``(nz,)``."""
-        return tuple(self.origin[i] + self.voxel * np.arange(self.shape[i]) for i in range(3))
-
-    def centers(self) -> np.ndarray:
-        """``(nx, ny, nz, 3)`` voxel centres in frame coordinates."""
-        x, y, z = self.axes()
-        return np.stack(np.meshgrid(x, y, z, indexing="ij"), axis=-1)
-
-    def index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Voxel indices ``(N, 3)`` of ``(N, 3)`` frame points and the ``(N,)`` in-grid mask."""
-        idx = np.floor((np.asarray(points) - self.origin) / self.voxel + 0.5).astype(np.int64)
-        inside = np.all((idx >= 0) & (idx < np.array(self.shape)), axis=1)
-        return idx, inside
-
-    def continuous_index(self, points: np.ndarray) -> np.ndarray:
-        """``(3, N)`` fractional voxel coordinates, for ``ndimage.map_coordinates``."""
-        return ((np.asarray(points) - self.origin) / self.voxel).T
 
 
 @dataclass(frozen=True, eq=False)
@@ -211,66 +179,17 @@ def observe(
     Raises:
         LimitExceeded: the grid would be larger than ``max_voxels``.
     """
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    points = points[np.all(np.isfinite(points), axis=1)]
-    if len(points) < 10:
-        raise ValueError(f"too few observed points to complete a shape ({len(points)})")
-    frame = support_frame(points, table_plane)
-    local = clean_points(frame.to_local(points), frame)
-    if len(local) < 10:
-        raise ValueError(f"too few observed points to complete a shape ({len(local)} after cleaning)")
-    low, high = np.quantile(local, 0.005, axis=0), np.quantile(local, 0.995, axis=0)
-    low, high = np.minimum(low, local.min(axis=0)), np.maximum(high, local.max(axis=0))
-    size = float(np.max(high - low))
-    voxel = float(np.clip(size / cells_across, *voxel_range))
-    pad = 2 * voxel + 0.1 * size
-    lower = np.array([low[0] - pad, low[1] - pad - 0.15 * size, 0.5 * voxel if frame.has_table else low[2] - pad])
-    upper = np.array([high[0] + back_extent * size + pad, high[1] + pad + 0.15 * size, high[2] + pad])
-    shape = tuple(int(n) for n in np.ceil((upper - lower) / voxel).astype(int) + 1)
-    count = int(np.prod(np.array(shape, dtype=np.float64)))
-    if max_voxels is not None and count > max_voxels:
-        raise LimitExceeded(
-            name,
-            f"its voxel grid would be {shape[0]}x{shape[1]}x{shape[2]} ({count / 1e6:.1f} million voxels of "
-            f"{voxel * 1000:.1f} mm), over the limit of {max_voxels / 1e6:.1f} million (generate.max_voxels): "
-            f"the observed points span {size:.2f} m",
-        )
-    grid = VoxelGrid(origin=lower, voxel=voxel, shape=shape)  # type: ignore[arg-type]
-
-    centers_cam = frame.to_camera(grid.centers().reshape(-1, 3))
-    voxel_pixels, voxel_depth = free_space.pixels(centers_cam)
-    free = free_space.is_free(centers_cam).reshape(shape)
-    del centers_cam
-    # Distance into the seen-empty region, so a fit feels how far it bulges into it.
-    free_depth = (ndimage.distance_transform_edt(free) * voxel).astype(np.float32)
-    flat_amodal = np.asarray(amodal_mask, dtype=bool).ravel()
-    in_amodal = np.zeros(len(voxel_pixels), bool)
-    in_amodal[voxel_pixels >= 0] = flat_amodal[voxel_pixels[voxel_pixels >= 0]]
-    in_amodal = in_amodal.reshape(shape)
-    observed = np.zeros(shape, bool)
+    frame, local = _local_points(points, table_plane)
+    grid = _grid_around(local, frame, cells_across, voxel_range, back_extent, max_voxels, name)
+    voxel_pixels, voxel_depth, free, free_depth, in_amodal = _camera_view(grid, frame, free_space, amodal_mask)
+    observed = np.zeros(grid.shape, bool)
     idx, inside = grid.index(local)
     observed[tuple(idx[inside].T)] = True
-    beyond, ratio, behind = None, None, None
-    if ray_reach is not None:
-        beyond = beyond_reach(voxel_pixels, voxel_depth, free_space.seen_depth, ray_reach, observed)
-        ratio = reach_ratio(voxel_pixels, voxel_depth, free_space.seen_depth, ray_reach, observed)
-    if neighbour_skin is not None:
-        inside_image = voxel_pixels >= 0
-        behind = np.zeros(len(voxel_pixels), bool)
-        pixels = voxel_pixels[inside_image]
-        seen = free_space.seen_depth.ravel()[pixels]
-        skin = neighbour_skin.ravel()[pixels]
-        gap = voxel_depth[inside_image] - seen
-        behind[inside_image] = (skin > 0) & (seen > 0) & (gap > 0) & (gap < skin)
-        behind = behind.reshape(shape) & ~observed
-        beyond = behind if beyond is None else beyond | behind
-    floor = np.zeros(shape[:2])
+    seen_depth = free_space.seen_depth
+    beyond, ratio, behind = _reach_limits(voxel_pixels, voxel_depth, seen_depth, ray_reach, neighbour_skin, observed)
+    floor = np.zeros(grid.shape[:2])
     if other_points is not None and len(other_points) and frame.has_table:
-        others_local = frame.to_local(other_points)
-        supports = others_local
-        if other_labels is not None:
-            supports = others_local[_could_carry(local, others_local, np.asarray(other_labels))]
-        floor = np.maximum(_floor_under(observed, others_local, grid), _support_height(local, supports))
+        floor = floor_heights(local, frame.to_local(other_points), other_labels, observed, grid)
     return Observation(
         frame=frame,
         grid=grid,
@@ -289,82 +208,78 @@ def observe(
     )
 
 
-def _could_carry(points: np.ndarray, others: np.ndarray, labels: np.ndarray, *, slack: float = 0.01) -> np.ndarray:
-    """``(M,)`` bool: the other points whose object could carry this one.
-
-    Whatever carries an object lies under it, so its top (98th percentile height) is below the
-    object's top (give or take ``slack``, for a banana draped over a ball): a neighbour that
-    reaches higher stands beside it, whatever part of it shows near the object's footprint
-    (the side of a ball in front of a flat box whose foot it hides). The carrier's top may be
-    above the object's bottom: a leaning or draped object.
-    """
-    top = float(np.quantile(points[:, 2], 0.98))
-    keep = np.zeros(len(others), bool)
-    for label in np.unique(labels):
-        own = labels == label
-        if np.quantile(others[own, 2], 0.98) < top + slack:
-            keep |= own
-    return keep
+def _local_points(points: np.ndarray, table_plane: np.ndarray | None) -> tuple[SupportFrame, np.ndarray]:
+    """The support frame and the finite, cleaned points in it (at least 10 of them)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if len(points) < 10:
+        raise ValueError(f"too few observed points to complete a shape ({len(points)})")
+    frame = support_frame(points, table_plane)
+    local = clean_points(frame.to_local(points), frame)
+    if len(local) < 10:
+        raise ValueError(f"too few observed points to complete a shape ({len(local)} after cleaning)")
+    return frame, local
 
 
-def _support_height(points: np.ndarray, others: np.ndarray, *, grow: float = 0.005) -> float:
-    """Height of the objects an elevated object rests on, 0 when it stands on the table.
-
-    An object whose lowest observed point is well above the table (by 1.5 cm and a quarter of
-    its height) either stands behind something that hides its foot, or rests on other objects.
-    In the second case those objects' surfaces show under its footprint (they stick out from
-    below its edges), not in front of it: points of other objects inside its footprint's
-    convex hull grown by ``grow``, below its lowest point, give the support height (their 75th
-    percentile) when there are at least 10.
-    """
-    from scipy.spatial import ConvexHull, Delaunay, QhullError
-
-    bottom = float(np.quantile(points[:, 2], 0.02))
-    top = float(np.quantile(points[:, 2], 0.98))
-    if bottom < max(0.015, 0.25 * top):
-        return 0.0
-    xy = points[:, :2]
-    low, high = xy.min(axis=0) - grow, xy.max(axis=0) + grow
-    candidates = others[
-        (others[:, 2] > 0.005)
-        & (others[:, 2] < bottom)
-        & np.all((others[:, :2] >= low) & (others[:, :2] <= high), axis=1)
-    ]
-    if len(candidates) < 10:
-        return 0.0
-    try:
-        corners = xy[ConvexHull(xy).vertices]
-    except QhullError:
-        return 0.0
-    centre = corners.mean(axis=0)
-    radial = corners - centre
-    corners = corners + grow * radial / np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
-    under = Delaunay(corners).find_simplex(candidates[:, :2]) >= 0
-    return float(np.quantile(candidates[under, 2], 0.75)) if under.sum() >= 10 else 0.0
+def _grid_around(
+    local: np.ndarray, frame: SupportFrame, cells_across: int, voxel_range: tuple[float, float],
+    back_extent: float, max_voxels: int | None, name: str,
+) -> VoxelGrid:
+    """The grid over the observed points, the hidden back and a margin (see :func:`observe`)."""
+    low, high = np.quantile(local, 0.005, axis=0), np.quantile(local, 0.995, axis=0)
+    low, high = np.minimum(low, local.min(axis=0)), np.maximum(high, local.max(axis=0))
+    size = float(np.max(high - low))
+    voxel = float(np.clip(size / cells_across, *voxel_range))
+    pad = 2 * voxel + 0.1 * size
+    lower = np.array([low[0] - pad, low[1] - pad - 0.15 * size, 0.5 * voxel if frame.has_table else low[2] - pad])
+    upper = np.array([high[0] + back_extent * size + pad, high[1] + pad + 0.15 * size, high[2] + pad])
+    shape = tuple(int(n) for n in np.ceil((upper - lower) / voxel).astype(int) + 1)
+    count = int(np.prod(np.array(shape, dtype=np.float64)))
+    if max_voxels is not None and count > max_voxels:
+        raise LimitExceeded(
+            name,
+            f"its voxel grid would be {shape[0]}x{shape[1]}x{shape[2]} ({count / 1e6:.1f} million voxels of "
+            f"{voxel * 1000:.1f} mm), over the limit of {max_voxels / 1e6:.1f} million (generate.max_voxels): "
+            f"the observed points span {size:.2f} m",
+        )
+    return VoxelGrid(origin=lower, voxel=voxel, shape=shape)  # type: ignore[arg-type]
 
 
-def _floor_under(observed: np.ndarray, others: np.ndarray, grid: VoxelGrid) -> np.ndarray:
-    """``(nx, ny)`` heights of other objects' surfaces below the object's observed columns.
+def _camera_view(
+    grid: VoxelGrid, frame: SupportFrame, free_space: FreeSpace, amodal_mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What the camera says of each voxel: ``(pixel, depth, free, free_depth, in_amodal)``."""
+    centers_cam = frame.to_camera(grid.centers().reshape(-1, 3))
+    voxel_pixels, voxel_depth = free_space.pixels(centers_cam)
+    free = free_space.is_free(centers_cam).reshape(grid.shape)
+    del centers_cam
+    # Distance into the seen-empty region, so a fit feels how far it bulges into it.
+    free_depth = (ndimage.distance_transform_edt(free) * grid.voxel).astype(np.float32)
+    in_amodal = np.zeros(len(voxel_pixels), bool)
+    in_amodal[voxel_pixels >= 0] = np.asarray(amodal_mask, dtype=bool).ravel()[voxel_pixels[voxel_pixels >= 0]]
+    return voxel_pixels, voxel_depth, free, free_depth, in_amodal.reshape(grid.shape)
 
-    A column's floor is the highest other-object point in it that is lower than the object's
-    own lowest point there, where at least 3 such points agree (a stray edge pixel of a
-    neighbour must not cut the object); other columns stay at the table (0).
-    """
-    idx, _ = grid.index(others)
-    # Points above or below the grid still mark their column: only x and y must be inside.
-    in_columns = (idx[:, 0] >= 0) & (idx[:, 0] < grid.shape[0]) & (idx[:, 1] >= 0) & (idx[:, 1] < grid.shape[1])
-    idx, heights = idx[in_columns], others[in_columns, 2]
-    _, _, zs = grid.axes()
-    seen_columns = observed.any(axis=2)
-    own_lowest = np.where(seen_columns, zs[np.argmax(observed, axis=2)], -np.inf)
-    below = heights < own_lowest[idx[:, 0], idx[:, 1]] - grid.voxel
-    floor = np.zeros(grid.shape[:2])
-    count = np.zeros(grid.shape[:2], int)
-    np.maximum.at(floor, (idx[below, 0], idx[below, 1]), heights[below])
-    np.add.at(count, (idx[below, 0], idx[below, 1]), 1)
-    footprint = seen_columns & (count >= 3)
-    return np.where(footprint, np.clip(floor, 0.0, None), 0.0)
-
+def _reach_limits(
+    voxel_pixels: np.ndarray, voxel_depth: np.ndarray, seen_depth: np.ndarray,
+    ray_reach: np.ndarray | None, skin: np.ndarray | None, observed: np.ndarray,
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """``(beyond, reach, behind_skin)`` of the :class:`Observation`; each None without its prior."""
+    beyond, ratio, behind = None, None, None
+    if ray_reach is not None:
+        beyond = beyond_reach(voxel_pixels, voxel_depth, seen_depth, ray_reach, observed)
+        ratio = reach_ratio(voxel_pixels, voxel_depth, seen_depth, ray_reach, observed)
+    if skin is not None:
+        # The unobserved voxels inside another object's body right behind its seen surface.
+        inside_image = voxel_pixels >= 0
+        behind = np.zeros(len(voxel_pixels), bool)
+        pixels = voxel_pixels[inside_image]
+        seen = seen_depth.ravel()[pixels]
+        thickness = skin.ravel()[pixels]
+        gap = voxel_depth[inside_image] - seen
+        behind[inside_image] = (thickness > 0) & (seen > 0) & (gap > 0) & (gap < thickness)
+        behind = behind.reshape(observed.shape) & ~observed
+        beyond = behind if beyond is None else beyond | behind
+    return beyond, ratio, behind
 
 def finish_occupancy(
     occupancy: np.ndarray, observation: Observation, *, grow: int = 0, grow_back: int = 0, reach_scale: float = 1.0
