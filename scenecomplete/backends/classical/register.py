@@ -35,6 +35,7 @@ box or an L-block), which is why the principal orientations come first in the wi
 
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import ClassVar
 
@@ -211,49 +212,26 @@ def register_mesh(
     judge = PoseJudge(observed, raycaster, intrinsics, config.scoring(), seen_depth)
 
     kept_as_is = judge.score(initial, "initial (unrefined)")
-    coarse, fine = config.icp_distances[:1], config.icp_distances[1:]
     if kept_as_is.merit >= config.trusted_merit:
         # A pose the generator placed: the wide search is for shapes in an arbitrary frame, and
         # here it could only trade the generator's carved fit for a spurious one.
         best = kept_as_is
-        near = tuple(d for d in fine if d <= config.visible_side_below)
+        near = tuple(d for d in config.icp_distances[1:] if d <= config.visible_side_below)
         if config.refine_trusted and near:
             moved = _refine(observed, raycaster, None, initial, intrinsics, near, config, centre=False)
             best = _choose([judge.score(moved, "initial (refined)"), kept_as_is], initial, config)
-            if best.fitness < kept_as_is.fitness:
-                best = kept_as_is
-        return Registration(
-            pose=Pose.from_matrix(_orthonormalise(best.camera_from_mesh)), fitness=best.fitness, rmse=best.rmse
-        )
-    samples, sample_normals = _surface_samples(mesh, config.voxel_size)
-    whole_surface = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(samples))
-    whole_surface.normals = o3d.utility.Vector3dVector(sample_normals)
-    whole_surface = whole_surface.voxel_down_sample(config.voxel_size)
-    # The coarse stage only has to find the basin: a sparser cloud does that as well, faster.
-    sparse = observed[:: max(1, int(np.ceil(len(observed) / config.coarse_points)))]
-
-    def search(starts: list[tuple[str, np.ndarray]], keep_first: bool) -> list[ScoredPose]:
-        """Coarse stage for every start, fine stages for the most promising few."""
-        rough = [
-            judge.score(_refine(sparse, raycaster, whole_surface, pose, intrinsics, coarse, config), name)
-            for name, pose in starts
-        ]
-        if keep_first:
-            # The initial start always goes on: a symmetric object has several equally good
-            # poses, and the one nearest the given pose should be among the finalists.
-            promising = [rough[0]] + sorted(rough[1:], key=lambda r: (-r.merit, r.rmse))[: config.refine_best - 1]
-        else:
-            promising = sorted(rough, key=lambda r: (-r.merit, r.rmse))[: config.refine_best]
-        if not fine:
-            return promising
-        return [
-            judge.score(
-                _refine(observed, raycaster, whole_surface, r.camera_from_mesh, intrinsics, fine, config, centre=False),
-                r.start,
-            )
-            for r in promising
-        ]
-
+        return _no_worse_than(best, kept_as_is)
+    search = functools.partial(
+        _search,
+        judge=judge,
+        observed=observed,
+        # The coarse stage only has to find the basin: a sparser cloud does that as well, faster.
+        sparse=observed[:: max(1, int(np.ceil(len(observed) / config.coarse_points)))],
+        raycaster=raycaster,
+        whole_surface=_whole_surface(mesh, config.voxel_size),
+        intrinsics=intrinsics,
+        config=config,
+    )
     # An initial pose that already explains the observation is only refined; otherwise the
     # local starts compete, and the wider search (costlier than all of them) runs only when no
     # local start explains the observation either.
@@ -269,7 +247,54 @@ def register_mesh(
             refined += search(wider, keep_first=False)
     # The unrefined initial pose competes too: when refinement gains nothing beyond the ties,
     # the pose given is kept rather than one that drifted along a symmetry.
-    best = _choose(refined + [kept_as_is], initial, config)
+    return _no_worse_than(_choose(refined + [kept_as_is], initial, config), kept_as_is)
+
+
+def _search(
+    starts: list[tuple[str, np.ndarray]],
+    keep_first: bool,
+    *,
+    judge: PoseJudge,
+    observed: np.ndarray,
+    sparse: np.ndarray,
+    raycaster: MeshRaycaster,
+    whole_surface: o3d.geometry.PointCloud,
+    intrinsics: CameraIntrinsics,
+    config: ClassicalRegisterConfig,
+) -> list[ScoredPose]:
+    """Coarse stage (on ``sparse``) for every start, fine stages (on ``observed``) for the most promising few."""
+    coarse, fine = config.icp_distances[:1], config.icp_distances[1:]
+    rough = [
+        judge.score(_refine(sparse, raycaster, whole_surface, pose, intrinsics, coarse, config), name)
+        for name, pose in starts
+    ]
+    if keep_first:
+        # The initial start always goes on: a symmetric object has several equally good
+        # poses, and the one nearest the given pose should be among the finalists.
+        promising = [rough[0]] + sorted(rough[1:], key=lambda r: (-r.merit, r.rmse))[: config.refine_best - 1]
+    else:
+        promising = sorted(rough, key=lambda r: (-r.merit, r.rmse))[: config.refine_best]
+    if not fine:
+        return promising
+    return [
+        judge.score(
+            _refine(observed, raycaster, whole_surface, r.camera_from_mesh, intrinsics, fine, config, centre=False),
+            r.start,
+        )
+        for r in promising
+    ]
+
+
+def _whole_surface(mesh, voxel_size: float) -> o3d.geometry.PointCloud:
+    """The mesh's whole surface as an oriented cloud at the registration's voxel size."""
+    samples, sample_normals = _surface_samples(mesh, voxel_size)
+    whole_surface = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(samples))
+    whole_surface.normals = o3d.utility.Vector3dVector(sample_normals)
+    return whole_surface.voxel_down_sample(voxel_size)
+
+
+def _no_worse_than(best: ScoredPose, kept_as_is: ScoredPose) -> Registration:
+    """The registration of ``best``, or of the pose given when ``best`` fits fewer points."""
     if best.fitness < kept_as_is.fitness:
         best = kept_as_is
     return Registration(
