@@ -22,7 +22,6 @@ MODULES_OVER: dict[str, int] = {
 # "path::function" -> its present length (a method is named by its function name alone).
 FUNCTIONS_OVER: dict[str, int] = {
     "scenecomplete/backends/foundation/stand_ins.py::random_inpainting_pipeline": 108,  # foundation owner
-    "scenecomplete/benchmark/realdata.py::evaluate_frame": 107,  # (#14)
 }
 
 

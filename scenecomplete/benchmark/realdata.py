@@ -119,7 +119,6 @@ class FrameOutcome:
 def evaluate_frame(sample: SceneSample, pipeline: Any) -> FrameOutcome:
     """Reconstruct one real frame with ``pipeline`` (a :class:`~scenecomplete.benchmark.run.PipelineMethod`)
     and score it against the frame itself; see the module docstring for each metric."""
-    from scenecomplete.evaluation import observation_metrics
     from scenecomplete.pipeline.steps import load_frame
 
     frame = sample.frame
@@ -177,10 +176,27 @@ def evaluate_frame(sample: SceneSample, pipeline: Any) -> FrameOutcome:
         record["coverage_ingested"] = record["coverage"]
     else:
         record["coverage_ingested"] = coverage_of(piece_distances(reference_points(ingested, K, mask), meshes))
+    record.update(_piece_flags(distances, meshes, indices))
+    closed = [i for i, m in enumerate(meshes) if _is_closed(m)]
+    record["open_pieces"] = len(meshes) - len(closed)
+    by_index = {m.object_index: m for m in ordered}
+    own_masks = [store.get_mask(by_index[indices[i]].mask) for i in closed]
+    record.update(_volume_metrics(depth, K, plane, own_masks, [meshes[i] for i in closed]))
+    record["mask_agreement"] = _mask_agreement(truth, predicted)
+    record["physics"] = {"pipeline": reconstruction_row(store, manifest)}
+    record["metric_seconds"] = time.perf_counter() - started
+    return FrameOutcome(
+        record=_jsonable(record), rgb=np.asarray(frame.rgb), intrinsics=K, masks=predicted,
+        mask_indices=[m.object_index for m in ordered], meshes=meshes, mesh_indices=indices,
+    )
+
+
+def _piece_flags(distances: Any, meshes: list[Any], indices: list[int]) -> dict[str, Any]:
+    """Each piece's largest extent, and the pieces too large or too far from the reference points."""
     far = far_piece_indices(distances)
     extents = [largest_extent(m) for m in meshes]
     oversize = [i for i, e in enumerate(extents) if e > OVERSIZE_EXTENT]
-    record.update(
+    return dict(
         piece_extent_m=extents,
         oversize_pieces=len(oversize),
         oversize_indices=[indices[i] for i in oversize],
@@ -188,41 +204,41 @@ def evaluate_frame(sample: SceneSample, pipeline: Any) -> FrameOutcome:
         far_indices=[indices[i] for i in far],
     )
 
-    closed = [i for i, m in enumerate(meshes) if _is_closed(m)]
-    record["open_pieces"] = len(meshes) - len(closed)
+
+def _volume_metrics(
+    depth: np.ndarray, K: CameraIntrinsics, plane: np.ndarray | None, own_masks: list[np.ndarray], closed: list[Any]
+) -> dict[str, float]:
+    """Free-space, below-table and interpenetration volumes of the closed pieces (NaN with none)."""
+    from scenecomplete.evaluation import observation_metrics
+
     volumes = dict(free_space_violation=float("nan"), free_space_volume=float("nan"), recon_volume=0.0,
                    below_table_volume=float("nan"), below_table_fraction=float("nan"),
                    interpenetration_volume=float("nan"), surface_agreement_own_masks=float("nan"))
-    if closed:
-        by_index = {m.object_index: m for m in ordered}
-        own_masks = np.stack([store.get_mask(by_index[indices[i]].mask) for i in closed])
-        observed = observation_metrics(depth, K, own_masks, [meshes[i] for i in closed], plane,
-                                       surface_tol=SURFACE_TOL, n_samples=VOLUME_SAMPLES, rng=0)
-        ip = observed.interpenetration
-        below = ip.total_below_table if plane is not None else float("nan")
-        volumes.update(
-            free_space_violation=observed.free_space_fraction,
-            free_space_volume=observed.free_space_volume,
-            recon_volume=observed.recon_volume,
-            below_table_volume=below,
-            below_table_fraction=below / observed.recon_volume if observed.recon_volume > 0 else float("nan"),
-            interpenetration_volume=ip.total_pairwise,
-            surface_agreement_own_masks=observed.surface_fraction,
-        )
-    record.update(volumes)
-
-    if truth.instance is not None:
-        record["mask_agreement"] = instance_agreement(truth.instance, predicted)
-    elif truth.foreground is not None:
-        record["mask_agreement"] = foreground_agreement(truth.foreground, predicted)
-    else:
-        record["mask_agreement"] = None
-    record["physics"] = {"pipeline": reconstruction_row(store, manifest)}
-    record["metric_seconds"] = time.perf_counter() - started
-    return FrameOutcome(
-        record=_jsonable(record), rgb=np.asarray(frame.rgb), intrinsics=K, masks=predicted,
-        mask_indices=[m.object_index for m in ordered], meshes=meshes, mesh_indices=indices,
+    if not closed:
+        return volumes
+    observed = observation_metrics(depth, K, np.stack(own_masks), closed, plane,
+                                   surface_tol=SURFACE_TOL, n_samples=VOLUME_SAMPLES, rng=0)
+    ip = observed.interpenetration
+    below = ip.total_below_table if plane is not None else float("nan")
+    volumes.update(
+        free_space_violation=observed.free_space_fraction,
+        free_space_volume=observed.free_space_volume,
+        recon_volume=observed.recon_volume,
+        below_table_volume=below,
+        below_table_fraction=below / observed.recon_volume if observed.recon_volume > 0 else float("nan"),
+        interpenetration_volume=ip.total_pairwise,
+        surface_agreement_own_masks=observed.surface_fraction,
     )
+    return volumes
+
+
+def _mask_agreement(truth: FrameTruth, predicted: np.ndarray) -> Any:
+    """Agreement of the predicted masks with the frame's instance masks, else its foreground; None without either."""
+    if truth.instance is not None:
+        return instance_agreement(truth.instance, predicted)
+    if truth.foreground is not None:
+        return foreground_agreement(truth.foreground, predicted)
+    return None
 
 
 # ---------------------------------------------------------------------------- the run
