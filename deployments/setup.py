@@ -67,6 +67,7 @@ def ensure_crash_automation(within: timedelta = CRASH_AFTER) -> str:
     except ValueError:  # none of that name
         existing = None
     if existing is not None:
+        assert isinstance(existing, Automation)  # Prefect gives a coroutine only in async code; this is sync
         existing.delete()
     return str(crash_automation(within).create().id)
 

@@ -22,6 +22,7 @@ and the same summary as JSON under ``runs/`` in the store.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -289,7 +290,7 @@ def run_pending(
     def finished() -> Iterator[tuple[str, Callable[[], SceneManifest]]]:
         for scene_id, future, took in bounded(pending, max_in_flight, submit):
             walls[scene_id] = took
-            yield scene_id, lambda scene_id=scene_id, future=future: attempt(scene_id, future)
+            yield scene_id, functools.partial(attempt, scene_id, future)
 
     def on_result(result: SceneResult) -> None:
         if result.failure is not None:
@@ -363,6 +364,7 @@ def _finished_outcome(
             stages={s: StageCount(computed=w.calls, seconds=w.seconds) for s, w in spent.items()},
         )
     manifest = work.manifest if work is not None else result.manifest
+    assert manifest is not None  # a scene that did not fail returned its manifest
     extra = work.failed_attempts if work is not None else {}
     stages = stage_counts(manifest, extra)
     preview = manifest.files.get("preview")

@@ -135,12 +135,14 @@ def committed_summary(
     """The committed state of the dataset's scenes, computing nothing (``reconstruct=False``)."""
     wanted = list(scene_ids) if scene_ids is not None else open_dataset(dataset_url, layout).scene_ids()
     manifests = _read_manifests(store, wanted, get_run_logger())
-    outcomes = [
-        SceneOutcome(scene_id=s, status="missing", message="not reconstructed")
-        if manifests.get(s) is None
-        else committed_outcome(store, manifests[s], "committed" if manifests[s].status.value != "failed" else "failed")
-        for s in wanted
-    ]
+
+    def outcome(scene_id: str) -> SceneOutcome:
+        manifest = manifests.get(scene_id)
+        if manifest is None:
+            return SceneOutcome(scene_id=scene_id, status="missing", message="not reconstructed")
+        return committed_outcome(store, manifest, "committed" if manifest.status.value != "failed" else "failed")
+
+    outcomes = [outcome(s) for s in wanted]
     return DatasetSummary(
         dataset_url=dataset_url, out_url=store.url, total=len(outcomes), completed=0, empty=0,
         skipped=sum(o.status == "committed" for o in outcomes), failed=sum(o.status == "failed" for o in outcomes),
@@ -152,7 +154,7 @@ def _metric_columns(record: dict[str, Any] | None, baselines: list[str], problem
     """Per-scene table columns: the pipeline's MIoU, CD (x1e4), GC (%), and each baseline's MIoU."""
     methods = (record or {}).get("methods", {})
     pipeline = methods.get("pipeline", {})
-    columns = {
+    columns: dict[str, Any] = {
         "miou": _round(pipeline.get("miou")),
         "cd_x1e4": _round(pipeline.get("cd"), 1e4),
         "gc_pct": _round(pipeline.get("gc")),

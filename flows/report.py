@@ -16,6 +16,7 @@ from collections import deque
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any
+from uuid import UUID
 
 from prefect.artifacts import (
     create_markdown_artifact,
@@ -90,6 +91,8 @@ class LiveReport:
 
         self._flushed = time.monotonic()
         progress = 100.0 * self.done / self.total if self.total else 100.0
+        # Prefect's create_* give coroutines only in async code; the report is written from sync code.
+        assert isinstance(self._progress, UUID) and isinstance(self._page, UUID)
         update_progress_artifact(self._progress, progress, description=self._line())
         with get_client(sync_client=True) as client:
             client.update_artifact(self._page, ArtifactUpdate(data=self.markdown()))

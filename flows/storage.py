@@ -53,7 +53,11 @@ class S3Storage(Block):
 
 def block_options(storage_block: str | None) -> S3Options | None:
     """The S3 options of the named block (None without a name: the environment's are used)."""
-    return S3Storage.load(storage_block).storage_options() if storage_block else None
+    if not storage_block:
+        return None
+    block = S3Storage.load(storage_block)
+    assert isinstance(block, S3Storage)  # Prefect gives a coroutine only in async code; this is sync
+    return block.storage_options()
 
 
 def open_store(url: str, storage_block: str | None = None) -> ArtifactStore:

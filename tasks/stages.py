@@ -193,11 +193,14 @@ class MeteredExecutor(InProcessExecutor):
         object_index: int | None = None,
         seed: int | None = None,
     ) -> Any:
-        where = {"label": label, "budget": budget, "object_index": object_index, "seed": seed}
+        submit = functools.partial(
+            super().submit, stage, fn, store, config, *inputs,
+            label=label, budget=budget, object_index=object_index, seed=seed,
+        )
         if not config.uses_gpu() or steps.is_stored(store, config, *inputs):  # a stored result needs no GPU
-            return super().submit(stage, fn, store, config, *inputs, **where)
+            return submit()
         if budget is not None:
             with failing_as(stage):
                 budget.check(stage)  # before waiting for a GPU slot, which may take long
         with self._slot():
-            return super().submit(stage, fn, store, config, *inputs, **where)
+            return submit()

@@ -30,9 +30,8 @@ def test_ruff_check_is_clean():
     assert result.returncode == 0, f"ruff check found problems:\n{result.stdout}{result.stderr}"
 
 
-# Clean today: the library. flows/, tasks/ and deployments/ still have findings (Prefect's
-# sync-or-coroutine return types, manifests read as Optional); they join this list once clean.
-TYPE_CHECKED = ["scenecomplete"]
+# The library and the Prefect layer (flows/, tasks/, deployments/) alike.
+TYPE_CHECKED = ["scenecomplete", "flows", "tasks", "deployments"]
 
 
 @pytest.mark.timeout(1200)

@@ -14,7 +14,7 @@ import resource
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Protocol, cast
 
 import numpy as np
 import trimesh
@@ -118,6 +118,20 @@ def _category(name: str) -> str:
     from scenecomplete.benchmark.ycb import ycb_category, ycb_object_names
 
     return ycb_category(name) if name in ycb_object_names() else "other"
+
+
+class ReconstructionMethod(Protocol):
+    """What scoring reads of the pipeline method: :class:`PipelineMethod`, which reconstructs, or
+    a committed reconstruction read back (``tasks.evaluate.CommittedReconstruction``)."""
+
+    config: Any
+    store: Any
+    samples: int
+    last_timings: dict[str, float]
+    last_manifest: Any
+    last_hypotheses: list[list[trimesh.Trimesh]]
+
+    def __call__(self, sample: SceneSample) -> dict[str, Reconstruction]: ...
 
 
 class PipelineMethod:
@@ -308,7 +322,7 @@ def score_scene(
     sample: SceneSample,
     dataset_url: str,
     methods: Sequence[str],
-    pipeline: PipelineMethod | None,
+    pipeline: ReconstructionMethod | None,
     metrics: MetricsConfig,
 ) -> dict[str, Any]:
     gt = sample.ground_truth
@@ -375,7 +389,7 @@ def score_scene(
 
 def score_samples(
     sample: SceneSample,
-    pipeline: PipelineMethod,
+    pipeline: ReconstructionMethod,
     top1: Reconstruction,
     gt_meshes: Sequence[trimesh.Trimesh],
     gt_masks: np.ndarray,
