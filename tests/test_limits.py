@@ -21,7 +21,6 @@ MODULES_OVER: dict[str, int] = {
 
 # "path::function" -> its present length (a method is named by its function name alone).
 FUNCTIONS_OVER: dict[str, int] = {
-    "scenecomplete/backends/foundation/stand_ins.py::random_inpainting_pipeline": 108,  # foundation owner
 }
 
 

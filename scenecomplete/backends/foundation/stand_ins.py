@@ -55,76 +55,12 @@ def random_inpainting_pipeline(out: str | Path, *, tiny: bool, seed: int = 0, ha
         ``out`` as a Path; it loads with ``AutoPipelineForInpainting.from_pretrained``.
     """
     import torch
-    from diffusers import (
-        AutoencoderKL,
-        DDIMScheduler,
-        StableDiffusionInpaintPipeline,
-        UNet2DConditionModel,
-    )
-    from transformers import CLIPTextConfig, CLIPTextModel
+    from diffusers import DDIMScheduler, StableDiffusionInpaintPipeline
+    from transformers import CLIPTextModel
 
     tokenizer = byte_level_clip_tokenizer(77)
     with _seeded(seed):
-        if tiny:
-            unet = UNet2DConditionModel(
-                sample_size=16,
-                in_channels=9,
-                out_channels=4,
-                block_out_channels=(8, 16),
-                layers_per_block=1,
-                down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
-                up_block_types=("CrossAttnUpBlock2D", "UpBlock2D"),
-                cross_attention_dim=16,
-                attention_head_dim=2,
-                norm_num_groups=4,
-            )
-            vae = AutoencoderKL(
-                in_channels=3,
-                out_channels=3,
-                block_out_channels=(8, 16),
-                down_block_types=("DownEncoderBlock2D",) * 2,
-                up_block_types=("UpDecoderBlock2D",) * 2,
-                latent_channels=4,
-                norm_num_groups=4,
-                sample_size=32,
-            )
-            text = CLIPTextConfig(
-                hidden_size=16, intermediate_size=32, num_attention_heads=2, num_hidden_layers=1, projection_dim=16
-            )
-        else:
-            # stabilityai/stable-diffusion-2-inpainting's published configs.
-            unet = UNet2DConditionModel(
-                sample_size=64,
-                in_channels=9,
-                out_channels=4,
-                block_out_channels=(320, 640, 1280, 1280),
-                layers_per_block=2,
-                down_block_types=("CrossAttnDownBlock2D",) * 3 + ("DownBlock2D",),
-                up_block_types=("UpBlock2D",) + ("CrossAttnUpBlock2D",) * 3,
-                cross_attention_dim=1024,
-                attention_head_dim=(5, 10, 20, 20),
-                use_linear_projection=True,
-            )
-            vae = AutoencoderKL(
-                in_channels=3,
-                out_channels=3,
-                block_out_channels=(128, 256, 512, 512),
-                layers_per_block=2,
-                down_block_types=("DownEncoderBlock2D",) * 4,
-                up_block_types=("UpDecoderBlock2D",) * 4,
-                latent_channels=4,
-                sample_size=512,
-            )
-            text = CLIPTextConfig(
-                hidden_size=1024,
-                intermediate_size=4096,
-                num_attention_heads=16,
-                num_hidden_layers=23,
-                projection_dim=512,
-                hidden_act="gelu",
-                max_position_embeddings=77,
-                vocab_size=49408,
-            )
+        unet, vae, text = _tiny_sd_parts() if tiny else _sd2_inpainting_parts()
         text.vocab_size = max(text.vocab_size, len(tokenizer))
         text.max_position_embeddings = max(text.max_position_embeddings, tokenizer.model_max_length)
         text.bos_token_id, text.eos_token_id = tokenizer.bos_token_id, tokenizer.eos_token_id
@@ -148,6 +84,80 @@ def random_inpainting_pipeline(out: str | Path, *, tiny: bool, seed: int = 0, ha
     out = Path(out)
     pipe.save_pretrained(out, safe_serialization=True)  # type: ignore[attr-defined]  # as above
     return out
+
+
+def _tiny_sd_parts() -> tuple[Any, Any, Any]:
+    """A few-thousand-parameter inpainting UNet (9 input channels), 2x VAE and text encoder config."""
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextConfig
+
+    unet = UNet2DConditionModel(
+        sample_size=16,
+        in_channels=9,
+        out_channels=4,
+        block_out_channels=(8, 16),
+        layers_per_block=1,
+        down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
+        up_block_types=("CrossAttnUpBlock2D", "UpBlock2D"),
+        cross_attention_dim=16,
+        attention_head_dim=2,
+        norm_num_groups=4,
+    )
+    vae = AutoencoderKL(
+        in_channels=3,
+        out_channels=3,
+        block_out_channels=(8, 16),
+        down_block_types=("DownEncoderBlock2D",) * 2,
+        up_block_types=("UpDecoderBlock2D",) * 2,
+        latent_channels=4,
+        norm_num_groups=4,
+        sample_size=32,
+    )
+    text = CLIPTextConfig(
+        hidden_size=16, intermediate_size=32, num_attention_heads=2, num_hidden_layers=1, projection_dim=16
+    )
+    return unet, vae, text
+
+
+def _sd2_inpainting_parts() -> tuple[Any, Any, Any]:
+    """Stable Diffusion 2 inpainting's UNet and VAE and its OpenCLIP ViT-H text encoder config (23 layers)."""
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextConfig
+
+    # stabilityai/stable-diffusion-2-inpainting's published configs.
+    unet = UNet2DConditionModel(
+        sample_size=64,
+        in_channels=9,
+        out_channels=4,
+        block_out_channels=(320, 640, 1280, 1280),
+        layers_per_block=2,
+        down_block_types=("CrossAttnDownBlock2D",) * 3 + ("DownBlock2D",),
+        up_block_types=("UpBlock2D",) + ("CrossAttnUpBlock2D",) * 3,
+        cross_attention_dim=1024,
+        attention_head_dim=(5, 10, 20, 20),
+        use_linear_projection=True,
+    )
+    vae = AutoencoderKL(
+        in_channels=3,
+        out_channels=3,
+        block_out_channels=(128, 256, 512, 512),
+        layers_per_block=2,
+        down_block_types=("DownEncoderBlock2D",) * 4,
+        up_block_types=("UpDecoderBlock2D",) * 4,
+        latent_channels=4,
+        sample_size=512,
+    )
+    text = CLIPTextConfig(
+        hidden_size=1024,
+        intermediate_size=4096,
+        num_attention_heads=16,
+        num_hidden_layers=23,
+        projection_dim=512,
+        hidden_act="gelu",
+        max_position_embeddings=77,
+        vocab_size=49408,
+    )
+    return unet, vae, text
 
 
 _BERT_WORDS = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ".", "?", "a", "red", "blue", "green", "box", "mug", "object"]
