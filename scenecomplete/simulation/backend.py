@@ -20,7 +20,7 @@ class MujocoExportConfig(BackendConfig, ExportParams):
 
     stage = "simulate"
     name = "mujoco"
-    version = "1"
+    version = "2"
 
     def build(self) -> Exporter:
         return Exporter(self)

@@ -48,19 +48,23 @@ def collision_parts(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["tr
 
 
 def decimated(mesh: "trimesh.Trimesh", faces: int) -> "trimesh.Trimesh":
-    """``mesh`` reduced to about ``faces`` faces by quadric edge collapse (pymeshlab), keeping its
-    topology; a mesh already that small is returned as it is."""
+    """``mesh`` reduced to about ``faces`` faces by quadric edge collapse (Open3D); a mesh already
+    that small is returned as it is.
+
+    Not pymeshlab's edge collapse: in a process that has loaded the pipeline's other native
+    libraries it corrupts the heap, and the process aborts when it exits.
+    """
+    import open3d as o3d
     import trimesh
 
     if len(mesh.faces) <= faces:
         return mesh
-    import pymeshlab
-
-    meshes = pymeshlab.MeshSet()
-    meshes.add_mesh(pymeshlab.Mesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32)))
-    meshes.meshing_decimation_quadric_edge_collapse(targetfacenum=int(faces), preservetopology=True)
-    out = meshes.current_mesh()
-    return trimesh.Trimesh(out.vertex_matrix(), out.face_matrix(), process=True)
+    full = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)),
+    )
+    out = full.simplify_quadric_decimation(target_number_of_triangles=int(faces))
+    return trimesh.Trimesh(np.asarray(out.vertices), np.asarray(out.triangles), process=True)
 
 
 def _coacd(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["trimesh.Trimesh"]:
