@@ -31,6 +31,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import os
 import sys
 import tempfile
 import time
@@ -380,7 +381,9 @@ def markdown(results: list[StageResult], device: str, tiny: bool) -> str:
 # ---------------------------------------------------------------------------- the whole profile
 
 REPO = Path(__file__).resolve().parents[1]
-REALDATA = REPO.parent / "shared" / "realdata"
+# The real frames are evaluation-only and never in the repository: beside the checkout, or where
+# SCENECOMPLETE_REALDATA points (as for the tests).
+REALDATA = Path(os.environ.get("SCENECOMPLETE_REALDATA", REPO.parent / "shared" / "realdata"))
 
 
 @dataclasses.dataclass
