@@ -117,66 +117,17 @@ def tiny_grounding_dino_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_sam2_dir(tmp_path_factory) -> Path:
     pytest.importorskip("transformers")
-    from transformers import (
-        Sam2Config,
-        Sam2HieraDetConfig,
-        Sam2MaskDecoderConfig,
-        Sam2Model,
-        Sam2PromptEncoderConfig,
-        Sam2VisionConfig,
-    )
+    from scenecomplete.backends.foundation.stand_ins import random_sam2
 
-    path = tmp_path_factory.mktemp("sam2-tiny-random")
-    backbone = Sam2HieraDetConfig(
-        hidden_size=8,
-        image_size=[64, 64],
-        blocks_per_stage=[1, 1, 2, 1],
-        embed_dim_per_stage=[8, 16, 32, 64],
-        num_attention_heads_per_stage=[1, 1, 1, 1],
-        window_size_per_stage=[4, 4, 2, 2],
-        global_attention_blocks=[3],  # not a stage's first block (those pool queries)
-        window_positional_embedding_background_size=[2, 2],
-    )
-    config = Sam2Config(
-        vision_config=Sam2VisionConfig(
-            backbone_config=backbone,
-            backbone_channel_list=[64, 32, 16, 8],
-            backbone_feature_sizes=[[16, 16], [8, 8], [4, 4]],
-            fpn_hidden_size=32,
-        ),
-        prompt_encoder_config=Sam2PromptEncoderConfig(hidden_size=32, image_size=64, patch_size=16),
-        mask_decoder_config=Sam2MaskDecoderConfig(
-            hidden_size=32, mlp_dim=64, num_attention_heads=2, iou_head_hidden_dim=32
-        ),
-    )
-    _save_random(Sam2Model, config, path, seed=2)
-    # What the real checkpoint's image processor holds (SAM 2 uses ImageNet's mean and std).
-    (path / "preprocessor_config.json").write_text(
-        json.dumps(
-            {
-                "image_mean": [0.485, 0.456, 0.406],
-                "image_std": [0.229, 0.224, 0.225],
-                "size": {"height": 64, "width": 64},
-            }
-        )
-    )
-    return path
+    return random_sam2(tmp_path_factory.mktemp("sam2-tiny-random"), tiny=True)
 
 
 @pytest.fixture(scope="session")
 def tiny_dinov2_dir(tmp_path_factory) -> Path:
     pytest.importorskip("transformers")
-    from transformers import Dinov2Config, Dinov2Model
+    from scenecomplete.backends.foundation.stand_ins import random_dinov2
 
-    path = tmp_path_factory.mktemp("dinov2-tiny-random")
-    config = Dinov2Config(
-        hidden_size=16, num_hidden_layers=1, num_attention_heads=2, intermediate_size=32, patch_size=14, image_size=56
-    )
-    _save_random(Dinov2Model, config, path, seed=3)
-    (path / "preprocessor_config.json").write_text(
-        json.dumps({"image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225]})
-    )
-    return path
+    return random_dinov2(tmp_path_factory.mktemp("dinov2-tiny-random"), tiny=True)
 
 
 @pytest.fixture
