@@ -507,15 +507,18 @@ def simulate_scene(
     *,
     budget: FrameBudget | None = None,
 ) -> SimulateResult:
-    """Export for simulators: the selected scene (and each further sample selection drew) as MJCF,
-    URDFs and meshes on the table plane, each with its settle check (``scenecomplete.simulation``)."""
+    """Export for simulators: the selected scene (and, where the backend's ``export_samples`` asks,
+    each further sample selection drew) as MJCF, URDFs and meshes on the table plane, each with its
+    settle check (``scenecomplete.simulation``)."""
     from scenecomplete.simulation import SimObject
 
     by_key = {(r.object_index, r.seed): r for r in registered}
     prompts = {mask.object_index: mask.prompt.text for mask in segmentation.masks}
     top = {index: order[0] for index, order in selection.ranking.items() if order}
     choices: list[tuple[int | None, dict[int, int]]] = [(None, top)]
-    choices += [(k, dict(sample.choice)) for k, sample in enumerate(selection.samples) if k > 0]
+    if getattr(config, "export_samples", False):
+        # Off by default: a settled export per sample cost more than the rest of the pipeline.
+        choices += [(k, dict(sample.choice)) for k, sample in enumerate(selection.samples) if k > 0]
     plane = None if segmentation.table_plane is None else np.asarray(segmentation.table_plane, dtype=np.float64)
 
     def compute(digest: str, key: Callable[[str], str]) -> SimulateResult:

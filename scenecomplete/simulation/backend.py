@@ -6,6 +6,8 @@ import importlib
 import importlib.metadata
 from functools import partial
 
+from pydantic import Field
+
 from scenecomplete.errors import BackendUnavailable
 from scenecomplete.simulation.export import Exporter
 from scenecomplete.simulation.params import ExportParams
@@ -16,11 +18,16 @@ INSTALL = "pip install 'scenecomplete[simulation]' -c constraints.txt (scripts/s
 
 
 class MujocoExportConfig(BackendConfig, ExportParams):
-    """MJCF + URDF export of the chosen scene (and its samples), settle-checked in MuJoCo (CPU)."""
+    """MJCF + URDF export of the chosen scene (and, on request, its samples), settle-checked in MuJoCo (CPU)."""
 
     stage = "simulate"
     name = "mujoco"
     version = "2"
+
+    export_samples: bool = Field(
+        default=False,
+        description="Also export and settle each further sample (select.samples > 1); each costs a full export.",
+    )
 
     def build(self) -> Exporter:
         return Exporter(self)

@@ -59,13 +59,14 @@ def test_the_export_is_cached_and_only_it_recomputes_for_its_own_parameters(stor
     assert _calls(changed) == {"simulate": 1}
 
 
-def test_each_further_sample_is_exported_too(store):
+@pytest.mark.parametrize("export_samples", [True, False])
+def test_each_further_sample_is_exported_on_request(store, export_samples):
     from scenecomplete.model import SceneStatus
     from scenecomplete.pipeline import export, steps
     from scenecomplete.pipeline.ingest import ingest_frame
     from scenecomplete.pipeline.results import SampledScene
 
-    config = _config()
+    config = _config(export_samples=export_samples)
     frame_ref = ingest_frame(store, box_frame(), config.ingest)
     stage = config.stage
     enumerated = steps.enumerate_objects(store, stage("enumerate"), frame_ref)
@@ -83,9 +84,10 @@ def test_each_further_sample_is_exported_too(store):
     drawn = selection.model_copy(update={"samples": (SampledScene(choice=top, score=0.0, weight=0.6),
                                                      SampledScene(choice=other, score=-1.0, weight=0.4))})  # fmt: skip
     simulated = steps.simulate_scene(store, stage("simulate"), frame_ref, segmentation, registered, drawn)
-    assert [e.sample for e in simulated.exports] == [None, 1]
+    assert [e.sample for e in simulated.exports] == ([None, 1] if export_samples else [None])
     manifest = export.commit_scene(
         store, frame_ref, config, segmentation, registered, drawn, SceneStatus.COMPLETE, "", [], simulation=simulated
     )
-    assert "simulation/scene.xml" in manifest.files and "samples/1/simulation/scene.xml" in manifest.files
-    assert set(manifest.metrics["settle_samples"]) == {"1"}
+    assert "simulation/scene.xml" in manifest.files
+    assert ("samples/1/simulation/scene.xml" in manifest.files) == export_samples
+    assert set(manifest.metrics.get("settle_samples", {})) == ({"1"} if export_samples else set())
