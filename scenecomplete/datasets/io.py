@@ -19,6 +19,7 @@ import numpy as np
 
 from scenecomplete.datasets.limits import DEFAULT_LIMITS, FrameLimits, check_camera, check_depth_units, check_pixels
 from scenecomplete.errors import InputError, LimitExceeded
+from scenecomplete.storage.objects import is_s3_filesystem, read_object
 from scenecomplete.storage.s3 import url_to_fs
 
 if TYPE_CHECKING:
@@ -67,8 +68,11 @@ def read_file_bytes(url: str, max_bytes: int = DEFAULT_LIMITS.max_file_bytes) ->
         raise InputError(url, "is a directory, expected a file")
     _check_regular(url, stat.S_IFREG, int(info.get("size") or 0), max_bytes)
     try:
-        with fs.open(path, "rb") as handle:
-            data = handle.read(max_bytes + 1)
+        if is_s3_filesystem(fs):  # the version the size was checked on, even when read in ranges
+            data = read_object(fs, path, info=info)
+        else:
+            with fs.open(path, "rb") as handle:
+                data = handle.read(max_bytes + 1)
     except FileNotFoundError as error:
         raise InputError(url, "file does not exist") from error
     except IsADirectoryError as error:

@@ -25,8 +25,8 @@ def ingest_frame(store: ArtifactStore, frame: RGBDFrame, ingest: IngestConfig) -
     rgb_bytes = encode_png(np.asarray(frame.rgb))
     raw = np.asarray(frame.depth, dtype=np.float32)
     raw_bytes = encode_npy(raw)
-    rgb = store.put_bytes(f"inputs/{sha256_bytes(rgb_bytes)}.png", rgb_bytes, "image/png")
-    raw_ref = store.put_bytes(f"inputs/{sha256_bytes(raw_bytes)}.npy", raw_bytes, "application/x-npy")
+    rgb = store.put_content(f"inputs/{sha256_bytes(rgb_bytes)}.png", rgb_bytes, "image/png")
+    raw_ref = store.put_content(f"inputs/{sha256_bytes(raw_bytes)}.npy", raw_bytes, "application/x-npy")
     common: dict[str, Any] = {"scene_id": frame.scene_id, "rgb": rgb, "intrinsics": frame.intrinsics, "source": frame.source}
     if not ingest.filter_depth:
         return FrameRef(depth=raw_ref, **common)
@@ -42,6 +42,6 @@ def ingest_frame(store: ArtifactStore, frame: RGBDFrame, ingest: IngestConfig) -
         raise InputError(frame.source or frame.scene_id, "the ingest depth filter removed every depth measurement")
     depth_bytes = encode_npy(filtered)
     depth_key = artifact_key("ingest", "depth_filter", digest, "depth.npy")
-    depth = store.put_bytes(depth_key, depth_bytes, "application/x-npy")
+    depth = store.put_content(depth_key, depth_bytes, "application/x-npy")
     store.remove_stale_partials(depth_key.rsplit("/", 1)[0])  # where an ingest that was killed left its own
     return FrameRef(depth=depth, raw_depth=raw_ref, ingest=provenance, **common)

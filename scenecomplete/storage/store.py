@@ -24,7 +24,6 @@ commit of the scene once they are older than :data:`ORPHAN_AGE_S`. See docs/stor
 from __future__ import annotations
 
 import builtins
-import errno
 import logging
 import os
 import re
@@ -47,6 +46,8 @@ from scenecomplete.errors import ArtifactCorrupted, ArtifactNotFound, StorageErr
 from scenecomplete.model import ArtifactRef, SceneManifest
 from scenecomplete.storage import codecs
 from scenecomplete.storage.keys import check_relative_key, sha256_bytes
+from scenecomplete.storage.objects import holds, read_object
+from scenecomplete.storage.objects import precondition_failed as _precondition_failed
 from scenecomplete.storage.s3 import S3Options, is_s3_url
 from scenecomplete.storage.s3 import storage_options as url_options
 from scenecomplete.validation import check_scene_id
@@ -81,6 +82,8 @@ log = logging.getLogger(__name__)
 # memory:// lives in this process, so a process-wide lock per scene is a true compare-and-swap.
 _memory_locks: dict[str, threading.Lock] = {}
 _memory_locks_guard = threading.Lock()
+# Striped, so that the locks of a dataset's many content keys take no memory per key.
+_content_locks = tuple(threading.Lock() for _ in range(64))
 
 # Errors from the filesystem layer that say nothing about the data: worth a retry. s3fs lets
 # botocore's connection errors through unwrapped, and they are not OSErrors.
@@ -116,6 +119,7 @@ class ArtifactStore:
         self.fs, root = fsspec.core.url_to_fs(self.url, **self._storage_options)
         self.root = root.rstrip("/")
         self._local = isinstance(self.fs, LocalFileSystem)
+        self._s3 = is_s3_url(self.url)
         if self._local:
             os.makedirs(self.root, exist_ok=True)
 
@@ -176,11 +180,33 @@ class ArtifactStore:
             raise StorageError(f"cannot write {self.uri(key)}: {error}") from error
         return ArtifactRef(key=key, sha256=sha256_bytes(data), media_type=media_type, size=len(data))
 
+    def put_content(self, key: str, data: bytes, media_type: str | None = None) -> ArtifactRef:
+        """:meth:`put_bytes` for a key that names its content (``inputs/<sha256>.png``, a
+        deterministic step's output): a key already holding exactly ``data`` is not written again.
+
+        Many scenes share such keys, and rewriting one is not only wasted: on a server whose
+        overwrite is not atomic for readers (``rclone serve s3``), a scene reading the key while
+        another rewrites it finds it missing. Only a whole object with these bytes counts
+        (:func:`~scenecomplete.storage.objects.holds`); anything else at the key is replaced.
+        Writers of one key in this process take turns, so only the first of them writes.
+        """
+        media_type = media_type or codecs.media_type_for(key)
+        with _content_locks[hash((self.url, key)) % len(_content_locks)]:
+            try:
+                if holds(self.fs, self.path(key), data):
+                    return ArtifactRef(key=key, sha256=sha256_bytes(data), media_type=media_type, size=len(data))
+            except PermissionError:
+                raise
+            except _TRANSIENT as error:
+                raise StorageError(f"cannot check {self.uri(key)}: {error}") from error
+            return self.put_bytes(key, data, media_type)
+
     def get_bytes(self, key_or_ref: str | ArtifactRef) -> bytes:
         """Read an artifact; with a reference, its hash is verified."""
         key = key_or_ref.key if isinstance(key_or_ref, ArtifactRef) else key_or_ref
         try:
-            data = self.fs.cat_file(self.path(key))
+            # On S3, one version of the object even where the read takes several requests.
+            data = read_object(self.fs, self.path(key)) if self._s3 else self.fs.cat_file(self.path(key))
         except FileNotFoundError as error:
             raise ArtifactNotFound(f"{self.uri(key)} does not exist") from error
         except _TRANSIENT as error:
@@ -507,24 +533,6 @@ def _version_time(version: str) -> float | None:
         return datetime.strptime(version.split("-", 1)[0], "%Y%m%dT%H%M%S%fZ").replace(tzinfo=timezone.utc).timestamp()
     except ValueError:
         return None  # not a version this store made: never removed
-
-
-def _precondition_failed(error: BaseException) -> bool:
-    """True when an S3 conditional PUT was refused (HTTP 412), however s3fs wrapped it."""
-    seen: BaseException | None = error
-    while seen is not None:
-        if isinstance(seen, FileExistsError):
-            return True
-        response = getattr(seen, "response", None)
-        if isinstance(response, dict):
-            code = str(response.get("Error", {}).get("Code", ""))
-            status = response.get("ResponseMetadata", {}).get("HTTPStatusCode")
-            if code in ("PreconditionFailed", "412") or status == 412:
-                return True
-        if isinstance(seen, OSError) and seen.errno == errno.EINVAL and "precondition" in str(seen).lower():
-            return True
-        seen = seen.__cause__ or seen.__context__
-    return False
 
 
 def _writer_is_gone(partial_name: str) -> bool:
