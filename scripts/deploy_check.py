@@ -8,6 +8,10 @@ From the repository root (the checkout workers run from), in a throwaway PREFECT
 2. ``prefect --no-prompt deploy --all`` (its build step makes the crash automation and the
    default dataset), then a **bare** ``prefect deployment run reconstruct-dataset/on-demand``,
    which must complete with the defaults; the nightly schedule must be active;
+2b. the same deployment on an S3 dataset: the default dataset copied to a loopback S3 server
+   (``tests/support/s3server.py``), read from there and the results written there, with the
+   server's endpoint and key pair in an ``S3Storage`` block only — the workers' environment has
+   no ``AWS_*`` or ``SCENECOMPLETE_S3_ENDPOINT`` variable (skip with ``--skip-s3``);
 3. a run on ``--scenes`` generated scenes, its worker's whole process group SIGKILLed while it
    runs: the seconds until the server marks the run Crashed, with no one acting (bar: 300 s);
 4. a rerun of the same dataset and output, on a fresh worker: it must complete and name the
@@ -106,7 +110,8 @@ def _wait_state(client, run_id: str, types: set[str], timeout: float) -> tuple[s
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", type=int, default=6, help="generated scenes of the run that is killed")
-    parser.add_argument("--skip-crash", action="store_true", help="only deploy and the bare run")
+    parser.add_argument("--skip-crash", action="store_true", help="only deploy, the bare run and the S3 run")
+    parser.add_argument("--skip-s3", action="store_true", help="no run on an S3 dataset")
     parser.add_argument("--healthy-s", type=float, default=0.0,
                         help="also run a healthy flow this long with heartbeats on: the automation must leave it alone")
     args = parser.parse_args()
@@ -114,8 +119,10 @@ def main() -> int:
     home = Path(tempfile.mkdtemp(prefix="scenecomplete-deploy-check-"))
     port = _free_port()
     url = f"http://127.0.0.1:{port}/api"
+    # Whatever reaches S3 in a flow run must come from the storage block (phase 2b).
+    clean = {name: value for name, value in os.environ.items() if not name.startswith(_S3_VARIABLE_PREFIXES)}
     env = {
-        **os.environ, "PREFECT_HOME": str(home), "PREFECT_API_URL": url, "PATH": f"{BIN}:{os.environ.get('PATH', '')}",
+        **clean, "PREFECT_HOME": str(home), "PREFECT_API_URL": url, "PATH": f"{BIN}:{os.environ.get('PATH', '')}",
         "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_UI_ENABLED": "false", "PREFECT_LOGGING_LEVEL": "INFO",
     }
     os.environ.update({"PREFECT_HOME": str(home), "PREFECT_API_URL": url})
@@ -138,6 +145,8 @@ def main() -> int:
             bare = _run_deployment(env)
             state, took = _wait_state(client, bare, {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}, 600)
             result.update(bare_run_state=state, bare_run_s=round(took, 1))
+            if not args.skip_s3:
+                result.update(_s3_run(env, client, home))
             if args.healthy_s > 0:
                 result["healthy_run_states"] = _healthy_run(env, args.healthy_s)
             if args.skip_crash:
@@ -183,6 +192,48 @@ def main() -> int:
         print(f"logs: {home}", file=sys.stderr)
 
 
+def _s3_run(env: dict[str, str], client, home: Path) -> dict[str, object]:
+    """The default dataset through the deployment from and to a loopback S3 server, its
+    credentials in a block alone: the run's state and what it committed there."""
+    sys.path.insert(0, str(REPO))
+    from flows.storage import S3Storage, open_store
+    from scenecomplete.datasets import open_dataset
+    from tests.support.s3server import S3Server
+
+    assert not any(name.startswith(_S3_VARIABLE_PREFIXES) for name in env), "the worker would see S3 settings"
+    server = S3Server(home / "s3" / "data").start()
+    try:
+        bucket = server.create_bucket("deploy-check")
+        source = REPO / "demo-output" / "input"  # the default dataset the build step wrote
+        files = [path for path in sorted(source.rglob("*")) if path.is_file()]
+        for path in files:
+            server.client().upload_file(str(path), bucket, f"datasets/demo/{path.relative_to(source).as_posix()}")
+        S3Storage(
+            endpoint_url=server.endpoint_url, region=server.region,
+            access_key_id=server.access_key, secret_access_key=server.secret_key,
+        ).save("deploy-check-s3", overwrite=True)
+        dataset, out = f"s3://{bucket}/datasets/demo", f"s3://{bucket}/results"
+        run = _run_deployment(env, f"dataset_url={dataset}", f"out_url={out}", "storage_block=deploy-check-s3")
+        state, took = _wait_state(client, run, {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}, 600)
+        store = open_store(out, "deploy-check-s3")
+        from scenecomplete.storage.s3 import s3_options_scope
+
+        with s3_options_scope(store.s3_options):
+            scenes = open_dataset(dataset).scene_ids()
+        statuses = {scene: getattr(store.read_manifest(scene), "status", None) for scene in scenes}
+        parameters = str(client.read_flow_run(run).parameters)
+        return {
+            "s3_run_state": state, "s3_run_s": round(took, 1), "s3_files_uploaded": len(files),
+            "s3_scenes_committed": {scene: status.value if status else None for scene, status in statuses.items()},
+            "s3_secret_in_parameters": server.secret_key in parameters or server.access_key in parameters,
+        }
+    finally:
+        server.close()
+
+
+_S3_VARIABLE_PREFIXES = ("AWS_", "SCENECOMPLETE_S3_")
+
+
 def _healthy_run(env: dict[str, str], seconds: float) -> list[str]:
     """A flow that only waits, well past the automation's 90 s, sending heartbeats: its states."""
     code = f"import time\nfrom prefect import flow\n@flow\ndef waits():\n    time.sleep({seconds})\n    return 'alive'\nwaits()\n"
@@ -199,6 +250,10 @@ def _healthy_run(env: dict[str, str], seconds: float) -> list[str]:
 def _report(result: dict[str, object]) -> int:
     print(json.dumps(result))
     ok = result.get("bare_run_state") == "COMPLETED" and result.get("nightly_schedule_active") is True
+    if "s3_run_state" in result:
+        committed = result["s3_scenes_committed"]
+        ok &= result["s3_run_state"] == "COMPLETED" and result["s3_secret_in_parameters"] is False
+        ok &= bool(committed) and all(status in ("complete", "empty") for status in committed.values())  # type: ignore[union-attr]
     if "healthy_run_states" in result:
         ok &= result["healthy_run_states"] == ["PENDING", "RUNNING", "COMPLETED"]
     if "killed_run_state" in result:
