@@ -97,7 +97,7 @@ class ClassicalGenerateConfig(BackendConfig):
 
     stage: ClassVar[str] = "generate"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "4"
+    version: ClassVar[str] = "5"
 
     families: tuple[str, ...] = Field(
         default=("auto", "extrusion", "runner_up", "symmetry", "revolution", "visual_hull"),

@@ -10,7 +10,9 @@ them agree with what was seen and differ only where nothing was.
 Seed 0 is the generator's best guess (the default family and growth: today's hypothesis); every
 later seed draws from the priors with its own random stream, odd seeds a hidden extent smaller
 than seed 0's and even seeds a larger one, so the K seeds of an object are K draws on both sides
-of the best guess rather than a fixed list of alternatives.
+of the best guess rather than a fixed list of alternatives. Seeds 1 and 2 (:data:`LOCAL_SEEDS`)
+keep seed 0's family and draw only the extent: they see the same visible surface as seed 0, so
+they are the alternatives a sample that must agree with the observation can always take.
 """
 
 from __future__ import annotations
@@ -44,6 +46,11 @@ seed 0 held 1.0-1.9 times the true volume of most objects, and every alternative
 prior over both sides came out larger still."""
 ROUNDS = 3
 """Each family's alternatives (superquadric orientations, symmetry planes, wall thicknesses)."""
+LOCAL_SEEDS = 2
+"""Seeds 1..LOCAL_SEEDS keep seed 0's family and alternative and draw only the hidden extent
+(seed 1 the smaller half, seed 2 the larger). A family change also moves the visible surface:
+on the development scenes, when every smaller draw took another family, 8 of 112 passed
+selection's fidelity gate, so the samples held hardly any object smaller than seed 0's."""
 
 
 @dataclass(frozen=True)
@@ -74,7 +81,8 @@ def draw_prior(
     Args:
         seed: the hypothesis's seed; 0 is the default hypothesis (``families[0]``, ``grow``,
             ``grow_back``, the prior's own reach); odd seeds draw a smaller hidden extent, even
-            seeds a larger one (:data:`SHRINK`, :data:`GROW`).
+            seeds a larger one (:data:`SHRINK`, :data:`GROW`); seeds up to :data:`LOCAL_SEEDS`
+            keep the default family and its first alternative.
         families: the families to draw from, the default first.
         grow, grow_back: the defaults of seed 0.
         weights: relative prior weight of each family (default: :data:`FAMILY_WEIGHTS`).
@@ -87,6 +95,8 @@ def draw_prior(
     p = np.asarray(weights, dtype=np.float64)
     family = families[int(rng.choice(len(families), p=p / p.sum()))]
     round_ = int(rng.integers(ROUNDS))
+    if seed <= LOCAL_SEEDS:  # drawn all the same, so the extent below is the one this seed drew before
+        family, round_ = families[0], 0
     half = SHRINK if seed % 2 else GROW
     grown = int(rng.integers(int(half["grow"][0]), int(half["grow"][1]) + 1))
     back = int(rng.integers(int(half["grow_back"][0]), int(half["grow_back"][1]) + 1))

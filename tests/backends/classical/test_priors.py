@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from scenecomplete.backends.classical.generate import ClassicalGenerateConfig
-from scenecomplete.backends.classical.priors import GROW, SHRINK, draw_prior
+from scenecomplete.backends.classical.priors import GROW, LOCAL_SEEDS, SHRINK, draw_prior
 from scenecomplete.evaluation import free_space_mask
 from tests.backends.classical.test_generate import BOX, box_scene, generator, occupied, request_for  # noqa: F401
 
@@ -31,8 +31,17 @@ def test_later_seeds_draw_every_prior_on_both_sides_of_seed0():
     assert priors == {seed: draw_prior(seed, FAMILIES, grow=1, grow_back=0) for seed in range(1, 81)}
 
 
+def test_the_first_seeds_after_0_keep_its_family_and_differ_only_in_extent():
+    local = [draw_prior(seed, FAMILIES, grow=1, grow_back=0) for seed in range(1, LOCAL_SEEDS + 1)]
+    assert [(p.family, p.round) for p in local] == [("auto", 0)] * LOCAL_SEEDS
+    smaller, larger = local[0], local[1]
+    assert smaller.grow_back < 0 and smaller.grow == 0 and smaller.reach_scale <= 1.0
+    assert larger.grow_back >= 0 and larger.grow >= 1 and larger.reach_scale >= 1.0
+
+
 def test_family_weights_choose_what_later_seeds_draw():
-    only_second = [draw_prior(seed, FAMILIES, grow=1, grow_back=0, weights=(0, 1, 0, 0, 0, 0)) for seed in range(1, 30)]
+    later = range(LOCAL_SEEDS + 1, 30)
+    only_second = [draw_prior(seed, FAMILIES, grow=1, grow_back=0, weights=(0, 1, 0, 0, 0, 0)) for seed in later]
     assert {p.family for p in only_second} == {"extrusion"}
     assert draw_prior(0, FAMILIES, grow=1, grow_back=0, weights=(0, 1, 0, 0, 0, 0)).family == "auto"
 
