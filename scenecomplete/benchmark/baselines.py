@@ -181,7 +181,11 @@ LABELS = {
     "pipeline": "SceneComplete",
 }
 
-VARIANTS = {"_seed0": "seed 0 only", "_best_of_k": "each object's best of K, picked with the ground truth"}
+VARIANTS = {
+    "_seed0": "seed 0 only",
+    "_best_of_k": "each object's best of K, picked with the ground truth",
+    "_refined": "physically refined poses",
+}
 """Method-name suffixes of the pipeline's comparison rows, with their report labels."""
 
 

@@ -9,12 +9,14 @@ parameters on the same table: its settled % is the ceiling of the reconstruction
 
 from __future__ import annotations
 
+import json
 import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from scenecomplete.benchmark.baselines import Reconstruction
 from scenecomplete.datasets.meshes import object_mesh
 from scenecomplete.errors import BackendUnavailable
 from scenecomplete.model import SceneManifest, SceneSample
@@ -90,6 +92,27 @@ def physics_record(
     return {"pipeline": reconstruction_row(store, manifest), "ground_truth": ground_truth_settle(sample, table_plane, params)}
 
 
+def refined_reconstruction(store: ArtifactStore, manifest: SceneManifest, chosen: Reconstruction) -> Reconstruction | None:
+    """The reconstruction with every exported object moved to its physically refined pose
+    (``simulation/refined.json``; docs/simulation.md), the meshes unchanged: scored beside the
+    unrefined one, it says whether refinement brings the scene closer to the ground truth. None
+    when the scene has no refinement."""
+    if "simulation/refined.json" not in manifest.files or "simulation/scene.json" not in manifest.files:
+        return None
+    scene = json.loads(store.get_bytes(manifest.files["simulation/scene.json"]))
+    refined = {row["index"]: np.asarray(row["pose_camera"]) for row in json.loads(store.get_bytes(manifest.files["simulation/refined.json"]))["objects"]}
+    camera_from_world = np.linalg.inv(np.asarray(scene["world_from_camera"]))
+    exported = {row["index"]: camera_from_world @ np.asarray(row["pose"]) for row in scene["objects"]}
+    meshes = []
+    for obj, mesh in zip(manifest.objects, chosen.meshes, strict=True):
+        moved = mesh.copy()
+        if obj.object_index in refined:
+            # The mesh is placed at the exported pose: the refinement is the change from it.
+            moved.apply_transform(refined[obj.object_index] @ np.linalg.inv(exported[obj.object_index]))
+        meshes.append(moved)
+    return Reconstruction(meshes, chosen.masks, list(chosen.source_index), chosen.table_plane)
+
+
 def physics_summary(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Over the scenes that have a physics row: load %, URDF parse %, settled % of objects and of
     scenes, and export + settle CPU seconds per object, for the reconstruction and the ground truth."""
@@ -109,6 +132,7 @@ def physics_summary(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "settled_scenes_pct": _pct(sum(bool(r.get("settled")) for r in found), len(found)),
             "cpu_s_per_object": sum(r.get("cpu_s", 0.0) for r in found) / objects if objects else float("nan"),
             "max_penetration_mm": 1e3 * float(np.mean([r.get("max_penetration_m", 0.0) for r in found])) if found else float("nan"),
+            **_refined_summary(found, objects),
         }
     pipeline = [row["pipeline"] for row in rows if row.get("pipeline")]
     if not pipeline:
@@ -116,6 +140,21 @@ def physics_summary(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
     summary["pipeline"]["loads_pct"] = _pct(sum(bool(r.get("loads")) for r in pipeline), len(pipeline))
     summary["pipeline"]["urdf_parse_pct"] = _pct(sum(r.get("urdfs_parsed", 0) for r in pipeline), sum(r.get("urdfs", 0) for r in pipeline))
     return summary
+
+
+def _refined_summary(found: Sequence[dict[str, Any]], objects: int) -> dict[str, float]:
+    """The refined poses' own settle check and how far refinement moved objects: a different
+    figure from the export's settled %, which is of the poses as reconstructed."""
+    refined = [r for r in found if "refined_objects_settled" in r]
+    if not refined:
+        return {}
+    count = sum(r.get("objects", 0) for r in refined)
+    return {
+        "refined_settled_objects_pct": _pct(sum(r["refined_objects_settled"] for r in refined), count),
+        "refined_max_penetration_mm": 1e3 * float(np.mean([r["refined_max_penetration_m"] for r in refined])),
+        "refine_mean_shift_mm": 1e3 * sum(r["refine_mean_shift_m"] * r.get("objects", 0) for r in refined) / count if count else float("nan"),
+        "refine_cpu_s_per_object": sum(r["refine_cpu_s"] for r in refined) / count if count else float("nan"),
+    }
 
 
 def _pct(part: float, whole: float) -> float:
@@ -136,6 +175,17 @@ def report_lines(summary: dict[str, Any]) -> list[str]:
                 f"| {label} | {row['scenes']} | {row['objects']} | {_cell(row.get('loads_pct'))} | {_cell(row.get('urdf_parse_pct'))} | "
                 f"{_cell(row['settled_objects_pct'])} | {_cell(row['settled_scenes_pct'])} | {_cell(row['max_penetration_mm'], 2)} | "
                 f"{_cell(row['cpu_s_per_object'], 2)} |"
+            )
+    refined = [(label, row) for label, row in (("reconstruction", recon), ("ground truth", truth)) if "refined_settled_objects_pct" in row]
+    if refined:
+        lines += ["", "Physical refinement (simulate.refine; refined.json): the settled % of the refined poses is their own check, "
+                  "not the export's figure above:", "",
+                  "| scene set | settled % (objects), refined poses | mean max penetration mm, refined | mean shift mm | refine CPU s / object |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        for label, row in refined:
+            lines.append(
+                f"| {label} | {_cell(row['refined_settled_objects_pct'])} | {_cell(row['refined_max_penetration_mm'], 2)} | "
+                f"{_cell(row['refine_mean_shift_mm'], 1)} | {_cell(row['refine_cpu_s_per_object'], 2)} |"
             )
     return lines
 

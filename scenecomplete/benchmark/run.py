@@ -363,6 +363,9 @@ def score_scene(
             # The simulate backends' configs carry the export parameters (simulation.params.ExportParams).
             simulate = cast(ExportParams, pipeline.config.stage("simulate"))
             record["physics"] = physics.physics_record(pipeline.store, pipeline.last_manifest, sample, table, simulate)
+            refined = physics.refined_reconstruction(pipeline.store, pipeline.last_manifest, produced["pipeline"])
+            if refined is not None:
+                reconstructions["pipeline_refined"] = refined
             if "pipeline_seed0" in produced:
                 reconstructions["pipeline_best_of_k"] = best_of_hypotheses(
                     gt_meshes, gt_masks, produced["pipeline"], pipeline.last_hypotheses

@@ -22,7 +22,7 @@ class MujocoExportConfig(BackendConfig, ExportParams):
 
     stage = "simulate"
     name = "mujoco"
-    version = "2"
+    version = "3"
 
     export_samples: bool = Field(
         default=False,

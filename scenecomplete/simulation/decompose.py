@@ -36,7 +36,7 @@ def collision_parts(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["tr
     hull = mesh.convex_hull
     if config.decomposition == "convex_hull":
         return [hull]
-    reduced = decimated(mesh, config.decimate_faces)
+    reduced = decimated(mesh, config.decimate_faces, config.decimate_tolerance_m)
     if config.decomposition == "coacd":
         parts = _coacd(reduced, config)
     else:
@@ -47,9 +47,14 @@ def collision_parts(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["tr
     return kept[: config.max_hulls] or [hull]
 
 
-def decimated(mesh: "trimesh.Trimesh", faces: int) -> "trimesh.Trimesh":
-    """``mesh`` reduced to about ``faces`` faces by quadric edge collapse (Open3D); a mesh already
-    that small is returned as it is.
+def decimated(mesh: "trimesh.Trimesh", faces: int, tolerance_m: float = float("inf")) -> "trimesh.Trimesh":
+    """``mesh`` reduced to about ``faces`` faces by quadric edge collapse (Open3D), as far as the
+    result stays within ``tolerance_m`` of the mesh both ways; a mesh already that small is
+    returned as it is.
+
+    A reduction that strays further is redone with twice the faces, and the mesh itself is used
+    when no reduction holds: quadric collapse of a mesh with many small handles (the repaired YCB
+    can and plate have genus 90 and more) can fold it into a fraction of its volume.
 
     Not pymeshlab's edge collapse: in a process that has loaded the pipeline's other native
     libraries it corrupts the heap, and the process aborts when it exits.
@@ -57,14 +62,39 @@ def decimated(mesh: "trimesh.Trimesh", faces: int) -> "trimesh.Trimesh":
     import open3d as o3d
     import trimesh
 
-    if len(mesh.faces) <= faces:
-        return mesh
     full = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(np.asarray(mesh.vertices, np.float64)),
         o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)),
     )
-    out = full.simplify_quadric_decimation(target_number_of_triangles=int(faces))
-    return trimesh.Trimesh(np.asarray(out.vertices), np.asarray(out.triangles), process=True)
+    target = int(faces)
+    while target < len(mesh.faces):
+        out = full.simplify_quadric_decimation(target_number_of_triangles=target)
+        reduced = trimesh.Trimesh(np.asarray(out.vertices), np.asarray(out.triangles), process=True)
+        if len(reduced.faces) and surface_deviation(mesh, reduced) <= tolerance_m:
+            return reduced
+        target *= 2
+    return mesh
+
+
+def surface_deviation(first: "trimesh.Trimesh", second: "trimesh.Trimesh", samples: int = 2000) -> float:
+    """The larger of the two one-sided distances (metres) from points of one surface to the other:
+    its vertices, and up to ``samples`` points spread over its faces (seeded: the same meshes give
+    the same number)."""
+    import open3d as o3d
+    import trimesh
+
+    def farthest(points: np.ndarray, mesh: "trimesh.Trimesh") -> float:
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(
+            o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32))
+        )
+        return float(scene.compute_distance(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))).numpy().max())
+
+    def points_of(mesh: "trimesh.Trimesh") -> np.ndarray:
+        spread, _ = trimesh.sample.sample_surface(mesh, samples, seed=0)
+        return np.concatenate([np.asarray(mesh.vertices, np.float64), spread])
+
+    return max(farthest(points_of(first), second), farthest(points_of(second), first))
 
 
 def _coacd(mesh: "trimesh.Trimesh", config: "ExportParams") -> list["trimesh.Trimesh"]:

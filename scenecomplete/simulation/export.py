@@ -8,7 +8,7 @@ returns the files (see :mod:`.writers` for the layout) with the settle check's r
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
@@ -16,8 +16,9 @@ import numpy as np
 
 from scenecomplete.simulation.bodies import Body, SimObject, mass_properties, table_under, world_from_camera
 from scenecomplete.simulation.decompose import collision_parts
-from scenecomplete.simulation.report import ObjectSettle, SettleReport
-from scenecomplete.simulation.settle import cpu_seconds, load_model, mujoco_module, settle
+from scenecomplete.simulation.refine import refine_poses
+from scenecomplete.simulation.report import ObjectSettle, RefinedObject, RefinedReport, SettleReport
+from scenecomplete.simulation.settle import cpu_seconds, load_model, mujoco_module, rotation_between, settle
 from scenecomplete.simulation.writers import body_name, mesh_files, mjcf, obj_bytes, table_urdf, urdf
 
 if TYPE_CHECKING:
@@ -66,8 +67,10 @@ def export_scene(
         files.update({path: obj_bytes(mesh) for path, mesh in mesh_files(body).items()})
     exported = cpu_seconds()
     names = [body_name(body) for body in bodies]
-    outcome = settle(load_model(files), names, config)
+    model = load_model(files)
+    outcome = settle(model, names, config)
     settled = cpu_seconds()
+    refined = _refined(model, bodies, table, files, world, config) if config.refine and bodies else None
     rows = tuple(_row(body, outcome[body_name(body)]) for body in bodies)
     report = SettleReport(
         settled=all(row.settled for row in rows),
@@ -79,10 +82,51 @@ def export_scene(
         table=source,
         export_cpu_s=exported - started,
         settle_cpu_s=settled - exported,
+        refined=refined,
     )
     files["scene.json"] = _scene_json(bodies, table, world)
     files["settle.json"] = report.model_dump_json(indent=1).encode()
     return SimulationExport(files=files, report=report)
+
+
+def _refined(model, bodies: Sequence[Body], table, files: dict[str, bytes], world: np.ndarray, config: "ExportParams") -> RefinedReport:
+    """The physical refinement (:mod:`.refine`) of the exported scene, written beside it as
+    ``refined.xml`` (the same bodies and meshes at the refined poses) and ``refined.json``; the
+    refined scene is then settle-checked as the export was, from rest."""
+    started = cpu_seconds()
+    names = [body_name(body) for body in bodies]
+    poses = refine_poses(model, names, config)
+    moved = [replace(body, world_pose=poses[body_name(body)]) for body in bodies]
+    files["refined.xml"] = mjcf(moved, table, config)
+    check = settle(load_model({**files, "scene.xml": files["refined.xml"]}), names, config)
+    camera_from_world = np.linalg.inv(world)
+    rows = []
+    for before, after in zip(bodies, moved, strict=True):
+        found: dict[str, Any] = check[body_name(after)]
+        rows.append(
+            RefinedObject(
+                index=after.source.index,
+                pose_camera=_rows(camera_from_world @ after.world_pose),
+                shift_m=float(np.linalg.norm(after.world_pose[:3, 3] - before.world_pose[:3, 3])),
+                turn_deg=rotation_between(before.world_pose[:3, :3], after.world_pose[:3, :3]),
+                penetration_m=float(found["penetration_m"]),
+                displacement_m=float(found["displacement_m"]),
+                rotation_deg=float(found["rotation_deg"]),
+                settled=bool(found["settled"]),
+            )
+        )
+    report = RefinedReport(
+        objects=tuple(rows),
+        settled=all(row.settled for row in rows),
+        max_penetration_m=max(row.penetration_m for row in rows),
+        cpu_s=cpu_seconds() - started,
+    )
+    files["refined.json"] = report.model_dump_json(indent=1).encode()
+    return report
+
+
+def _rows(matrix: np.ndarray) -> tuple[tuple[float, float, float, float], ...]:
+    return tuple((float(a), float(b), float(c), float(d)) for a, b, c, d in np.asarray(matrix))
 
 
 def _body(obj: SimObject, world: np.ndarray, config: "ExportParams") -> Body:
@@ -114,7 +158,7 @@ def _row(body: Body, outcome: dict[str, Any]) -> ObjectSettle:
         rotation_deg=float(outcome["rotation_deg"]),
         penetration_m=float(outcome["penetration_m"]),
         settled=bool(outcome["settled"]),
-        settled_pose=tuple((float(a), float(b), float(c), float(d)) for a, b, c, d in np.asarray(outcome["settled_pose"])),
+        settled_pose=_rows(outcome["settled_pose"]),
     )
 
 

@@ -54,6 +54,9 @@ class ExportParams(BaseModel):
     decimate_faces: int = Field(
         default=800, ge=100, description="The decomposition works on the mesh reduced to this many faces."
     )
+    decimate_tolerance_m: float = Field(
+        default=0.002, gt=0.0, description="... unless that strays further from the mesh: then twice the faces (or the mesh)."
+    )
     default_density: float = Field(default=500.0, gt=0.0, description="kg/m^3 of an object whose prompt names no known word.")
     densities: dict[str, float] = Field(
         default_factory=dict, description="kg/m^3 by prompt word, added to (or replacing) the built-in table."
@@ -74,6 +77,10 @@ class ExportParams(BaseModel):
     settle_s: float = Field(default=2.0, ge=0.0, description="Seconds the settle check simulates.")
     settled_m: float = Field(default=0.01, gt=0.0, description="An object settles when it moves less than this.")
     settled_deg: float = Field(default=10.0, gt=0.0, description="... and turns less than this many degrees.")
+    refine: bool = Field(default=True, description="Also write the physically refined poses (refined.json, refined.xml).")
+    refine_separate_s: float = Field(default=0.3, ge=0.0, description="Refinement: seconds without gravity, pushing overlaps apart.")
+    refine_rest_s: float = Field(default=1.0, ge=0.0, description="Refinement: then seconds with gravity, letting objects come to rest.")
+    refine_damping_s: float = Field(default=0.05, gt=0.0, description="Refinement: velocity decay time constant of every body while it comes to rest.")
 
     @field_validator("densities")
     @classmethod

@@ -51,14 +51,16 @@ def load_model(files: Mapping[str, bytes], folder: Path | None = None):
 
 
 def settle(model, names: list[str], config: "ExportParams") -> dict[str, dict[str, object]]:
-    """Simulate ``model`` for ``config.settle_s`` seconds; per body name: ``displacement_m``,
-    ``rotation_deg``, ``penetration_m`` (deepest contact at t = 0), ``settled`` and ``settled_pose``
+    """Simulate ``model`` for ``config.settle_s`` seconds; per body name: ``displacement_m`` (of
+    its centre of mass), ``origin_displacement_m`` (of its frame's origin), ``rotation_deg``, ``penetration_m`` (deepest contact at t = 0), ``settled`` and ``settled_pose``
     ``(4, 4)`` (object to world, after the simulation)."""
     mujoco = mujoco_module()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     ids = {name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) for name in names}
-    start = {name: (data.xpos[i].copy(), data.xquat[i].copy()) for name, i in ids.items()}
+    # The centre of mass, not the frame's origin: a model's origin can lie far outside it (a YCB
+    # can's is 7 cm from its centre), and a small turn would then read as a large move.
+    start = {name: (data.xipos[i].copy(), data.xquat[i].copy(), data.xpos[i].copy()) for name, i in ids.items()}
     depth = _penetrations(model, data)
     for _ in range(int(round(config.settle_s / model.opt.timestep))):
         mujoco.mj_step(model, data)
@@ -66,21 +68,34 @@ def settle(model, names: list[str], config: "ExportParams") -> dict[str, dict[st
     for name, i in ids.items():
         position, quaternion = data.xpos[i], data.xquat[i]
         if np.isfinite(position).all() and np.isfinite(quaternion).all():
-            moved = float(np.linalg.norm(position - start[name][0]))
-            turned = float(np.degrees(2 * np.arccos(min(1.0, abs(float(np.dot(quaternion, start[name][1])))))))
+            moved = float(np.linalg.norm(data.xipos[i] - start[name][0]))
+            origin_moved = float(np.linalg.norm(position - start[name][2]))
+            turned = _quaternion_angle(quaternion, start[name][1])
             pose = np.eye(4)
             pose[:3, :3] = data.xmat[i].reshape(3, 3)
             pose[:3, 3] = position
         else:
-            moved, turned, pose = UNSTABLE_M, 180.0, np.eye(4)
+            moved, origin_moved, turned, pose = UNSTABLE_M, UNSTABLE_M, 180.0, np.eye(4)
         found[name] = {
             "displacement_m": moved,
+            "origin_displacement_m": origin_moved,
             "rotation_deg": turned,
             "penetration_m": depth.get(i, 0.0),
             "settled": moved < config.settled_m and turned < config.settled_deg,
             "settled_pose": pose,
         }
     return found
+
+
+def _quaternion_angle(first: np.ndarray, second: np.ndarray) -> float:
+    """Degrees between two unit quaternions (w, x, y, z)."""
+    return float(np.degrees(2 * np.arccos(min(1.0, abs(float(np.dot(first, second)))))))
+
+
+def rotation_between(first: np.ndarray, second: np.ndarray) -> float:
+    """Degrees of the rotation taking the ``(3, 3)`` rotation ``first`` to ``second``."""
+    cosine = (float(np.trace(first.T @ second)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
 
 
 def _penetrations(model, data) -> dict[int, float]:

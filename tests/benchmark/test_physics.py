@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import json
 import uuid
 
+import numpy as np
 import pytest
 
-from scenecomplete.benchmark.physics import export_checks, physics_summary, reconstruction_row, report_lines
+from scenecomplete.benchmark.physics import (
+    export_checks,
+    physics_summary,
+    reconstruction_row,
+    refined_reconstruction,
+    report_lines,
+)
+from scenecomplete.benchmark.run import manifest_reconstructions
 from scenecomplete.pipeline.config import PipelineConfig
 from scenecomplete.pipeline.runner import reconstruct_frame
 from scenecomplete.storage import ArtifactStore
@@ -59,3 +68,39 @@ def test_the_summary_counts_objects_and_scenes():
     assert any(line.startswith("| reconstruction | 2 | 5 | 50.0 | 85.7 | 80.0 | 50.0 |") for line in lines)
     assert any(line.startswith("| ground truth (ceiling) | 2 | 6 | – | – | 100.0 |") for line in lines)
     assert physics_summary([{"scene_id": "x"}]) == {} and report_lines({}) == []
+
+
+def test_the_refined_row_moves_each_mesh_by_its_refinement_alone():
+    store, manifest = _committed()
+    chosen = manifest_reconstructions(store, manifest, (48, 64))[0]["pipeline"]
+    same = refined_reconstruction(store, manifest, chosen)
+    assert same is not None and len(same.meshes) == len(chosen.meshes)
+    # The boxes rest: the refinement leaves them (within a millimetre) where they were.
+    assert all(np.abs(a.vertices - b.vertices).max() < 1e-3 for a, b in zip(same.meshes, chosen.meshes, strict=True))
+    # A refinement 5 cm along the camera's x moves that mesh, and only it, by as much.
+    document = json.loads(store.get_bytes(manifest.files["simulation/refined.json"]))
+    scene = json.loads(store.get_bytes(manifest.files["simulation/scene.json"]))
+    exported = np.linalg.inv(np.asarray(scene["world_from_camera"])) @ np.asarray(scene["objects"][0]["pose"])
+    exported[0, 3] += 0.05
+    document["objects"][0]["pose_camera"] = exported.tolist()
+    files = dict(manifest.files)
+    files["simulation/refined.json"] = store.put_bytes("edited/refined.json", json.dumps(document).encode(), "application/json")
+    moved = refined_reconstruction(store, manifest.model_copy(update={"files": files}), chosen)
+    assert moved is not None
+    first = manifest.objects.index(next(o for o in manifest.objects if o.object_index == document["objects"][0]["index"]))
+    shift = moved.meshes[first].vertices - chosen.meshes[first].vertices
+    assert np.allclose(shift, [0.05, 0.0, 0.0], atol=1.5e-3)
+    without = {k: v for k, v in manifest.files.items() if k != "simulation/refined.json"}
+    assert refined_reconstruction(store, manifest.model_copy(update={"files": without}), chosen) is None
+
+
+def test_the_refined_figures_are_reported_apart_from_the_exports():
+    row = {"settled": False, "objects": 4, "objects_settled": 2, "cpu_s": 0.8, "max_penetration_m": 0.01,
+           "refined_objects_settled": 3, "refined_max_penetration_m": 0.001, "refine_mean_shift_m": 0.004, "refine_cpu_s": 0.2}
+    summary = physics_summary([{"physics": {"pipeline": {**row, "loads": True, "urdfs": 5, "urdfs_parsed": 5}, "ground_truth": row}}])
+    recon = summary["pipeline"]
+    assert recon["settled_objects_pct"] == 50.0 and recon["refined_settled_objects_pct"] == 75.0
+    assert recon["refine_mean_shift_mm"] == 4.0 and recon["refine_cpu_s_per_object"] == 0.05
+    lines = report_lines(summary)
+    assert any(line.startswith("| reconstruction | 1 | 4 | 100.0 | 100.0 | 50.0 |") for line in lines)
+    assert any(line.startswith("| reconstruction | 75.0 | 1.00 | 4.0 | 0.05 |") for line in lines)
