@@ -24,7 +24,7 @@ class ClassicalEnumerateConfig(BackendConfig):
 
     stage: ClassVar[str] = "enumerate"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "6"
+    version: ClassVar[str] = "7"
     shared: ClassVar[tuple[str, ...]] = ("analysis",)
 
     analysis: TabletopParams = Field(

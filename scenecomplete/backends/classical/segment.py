@@ -42,7 +42,7 @@ class ClassicalSegmentConfig(BackendConfig):
 
     stage: ClassVar[str] = "segment"
     name: ClassVar[str] = "classical"
-    version: ClassVar[str] = "6"
+    version: ClassVar[str] = "7"
     shared: ClassVar[tuple[str, ...]] = ("analysis",)
 
     analysis: TabletopParams = Field(

@@ -158,6 +158,22 @@ def test_depth_outlines_are_fattened_only_where_the_depth_spills_beside_the_colo
     assert _depth_fattened(height, coloured, valid & ~coloured, 0.006, 0.25) is fattened
 
 
+def test_a_box_beside_a_plate_is_not_taken_for_fattened_depth():
+    """The plate under the box's left side rises beside it as much as a little further away:
+    that is the plate, not the sensor's spill, so the band beside the box counts no halo."""
+    height, coloured = _box_heights(0)
+    plate = np.zeros_like(coloured)
+    plate[20:140, 20:75] = True
+    height[plate & ~coloured] = 0.015
+    valid = np.ones_like(coloured)
+    assert not _depth_fattened(height, coloured, valid & ~coloured, 0.006, 0.25)
+    # The same box with its depth spilling 6 px on the free side is fattened.
+    height[50:110, 110:116] = 0.10
+    height[44:50, 50:116] = 0.10
+    height[110:116, 50:116] = 0.10
+    assert _depth_fattened(height, coloured, valid & ~coloured, 0.006, 0.25)
+
+
 def test_depth_fattening_unmeasured_without_an_object_on_the_table():
     height, coloured = _box_heights(6)
     # The box stands on a plate: what lies beyond its band is not the table.

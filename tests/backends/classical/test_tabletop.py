@@ -13,6 +13,7 @@ from scenecomplete.backends.classical.tabletop import (
     colour_distance,
     dominant_colour,
 )
+from scenecomplete.backends.classical.tabletop.complete import complete_masks
 from scenecomplete.geometry.plane import plane_angle_deg
 from scenecomplete.model import RGBDFrame
 from scenecomplete.stages.shared import mask_iou
@@ -131,6 +132,23 @@ def test_pixels_without_depth_stay_in_the_mask(cluttered):
     red = max(analysis.objects, key=lambda o: mask_iou(o.mask, truth))
     assert red.mask[hole].mean() > 0.9
     assert mask_iou(red.mask, truth) >= 0.8
+
+
+@pytest.mark.parametrize(("floor_colour", "filled"), [((235, 235, 230), True), ((120, 120, 120), False)])
+def test_a_plates_floor_at_table_height_joins_its_rim_but_the_table_in_a_hoop_does_not(floor_colour, filled):
+    """Only the raised rim passes the depth threshold; what it encloses is the plate's floor
+    when it has the rim's colour, and the table seen through a hoop when it has the table's."""
+    labels = np.zeros((120, 120), np.int32)
+    yy, xx = np.mgrid[:120, :120]
+    radius = np.hypot(yy - 60, xx - 60)
+    labels[(radius >= 30) & (radius < 45)] = 1
+    rgb = np.full((120, 120, 3), 120, np.float32)  # the table
+    rgb[labels == 1] = (225, 225, 222)  # the rim, a little shaded
+    rgb[radius < 30] = floor_colour
+    table_pixels = labels == 0
+    completed = complete_masks(labels, np.ones_like(table_pixels), table_pixels, rgb, TabletopParams())
+    assert bool((completed[radius < 22] == 1).all()) == filled
+    assert not completed[radius > 55].any()
 
 
 # ------------------------------------------------------------------------- the cache

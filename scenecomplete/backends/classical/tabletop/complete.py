@@ -1,5 +1,4 @@
-"""Completing the masks with the pixels the depth threshold or the sensor left out.
-"""
+"""Completing the masks with the pixels the depth threshold or the sensor left out."""
 
 from __future__ import annotations
 
@@ -60,4 +59,54 @@ def complete_masks(
     owned = np.zeros(int(connected.max()) + 1, bool)
     owned[np.unique(connected[labels > 0])] = True
     grown[(grown > 0) & ~owned[connected]] = 0
-    return grown
+    return _fill_enclosed(grown, table_pixels, rgb, params)
+
+
+def _fill_enclosed(labels: np.ndarray, table_pixels: np.ndarray, rgb: np.ndarray, params: TabletopParams) -> np.ndarray:
+    """Fill the holes of the object masks that have the colour of the object around them.
+
+    A plate's or a tray's floor lies at the table's height, so the depth threshold leaves only
+    the rim. The table seen through a hoop or a roll of tape lies there as well, but has the
+    table's colour. Each hole (unlabelled pixels that the masks enclose; ``labels`` ``(H, W)``
+    int) goes to the object that bounds most of it when its mean colour is closer to that
+    object's colour beside the hole than to the table's (``table_pixels``) outside the object.
+    """
+    objects = labels > 0
+    holes, count = ndimage.label(ndimage.binary_fill_holes(objects) & ~objects)
+    if count == 0:
+        return labels
+    band = params.fill_radius
+    object_boxes = ndimage.find_objects(labels)
+    colours = rgb.astype(np.float64)
+    filled = labels.copy()
+    for index, hole_box in enumerate(ndimage.find_objects(holes), start=1):
+        window = _grown_box(hole_box, 1, labels.shape)
+        hole = holes[window] == index
+        bounding = labels[window][_dilated(hole, 1) & ~hole]
+        owner = int(np.bincount(bounding[bounding > 0]).argmax())
+        box = object_boxes[owner - 1]
+        assert box is not None  # the owner bounds the hole, so it has pixels
+        window = _grown_box(box, 2 * band, labels.shape)
+        hole = holes[window] == index
+        owned = labels[window] == owner
+        beside_hole = owned & _dilated(hole, band)
+        outside = table_pixels[window] & _dilated(owned, 2 * band) & ~ndimage.binary_fill_holes(owned)
+        if not outside.any():
+            continue
+        colour = colours[window][hole].mean(0)
+        to_object = colour_distance(colour, colours[window][beside_hole].mean(0))
+        to_table = colour_distance(colour, colours[window][outside].mean(0))
+        if to_object < to_table and to_object < 3 * params.colour_merge:
+            filled[window][hole] = owner
+    return filled
+
+
+def _grown_box(box: tuple[slice, ...], margin: int, shape: tuple[int, ...]) -> tuple[slice, ...]:
+    return tuple(
+        slice(max(0, b.start - margin), min(size, b.stop + margin)) for b, size in zip(box, shape, strict=True)
+    )
+
+
+def _dilated(mask: np.ndarray, px: int) -> np.ndarray:
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return cv2.dilate(mask.astype(np.uint8), disc).astype(bool)

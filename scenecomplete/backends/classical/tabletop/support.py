@@ -266,7 +266,8 @@ def _depth_fattened(
     beyond, _ = raised_share(_FATTENED_TABLE_RING_PX)
     measured = (band_pixels >= _FATTENED_MIN_BAND_PIXELS) & (beyond < 0.5)
     measured[0] = False
-    return not measured.any() or float(np.median(band[measured])) >= evidence
+    # What rises beyond the band too (a plate under a fork, a neighbour) is not the sensor's.
+    return not measured.any() or float(np.median((band - beyond)[measured])) >= evidence
 
 
 def _depth_halo(surface: np.ndarray, candidates: np.ndarray, colour_edge: np.ndarray, width: int) -> np.ndarray:
