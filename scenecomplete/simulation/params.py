@@ -80,6 +80,7 @@ class ExportParams(BaseModel):
     refine: bool = Field(default=True, description="Also write the physically refined poses (refined.json, refined.xml).")
     refine_separate_s: float = Field(default=0.3, ge=0.0, description="Refinement: seconds without gravity, pushing overlaps apart.")
     refine_rest_s: float = Field(default=1.0, ge=0.0, description="Refinement: then seconds with gravity, letting objects come to rest.")
+    refine_turns: bool = Field(default=True, description="Refinement: objects may turn as they come to rest (false: they only translate).")
     refine_damping_s: float = Field(default=0.05, gt=0.0, description="Refinement: velocity decay time constant of every body while it comes to rest.")
 
     @field_validator("densities")

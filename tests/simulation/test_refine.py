@@ -73,3 +73,12 @@ def test_surface_deviation_is_the_distance_between_surfaces():
     outer = trimesh.creation.icosphere(subdivisions=4, radius=0.052)
     assert surface_deviation(inner, outer) == pytest.approx(0.002, abs=2e-4)
     assert surface_deviation(inner, inner) < 1e-6
+
+
+def test_without_turns_a_tipping_object_only_translates():
+    tipping = SimObject(0, "box", BOX, on_table(BOX, 0.06, tilt_deg=35.0))  # on an edge, 1 cm up
+    turning = export_scene([tipping], PLANE, CONFIG).report.refined
+    held = export_scene([tipping], PLANE, CONFIG.model_copy(update={"refine_turns": False})).report.refined
+    assert turning is not None and held is not None
+    assert turning.objects[0].turn_deg > 20.0  # it tips onto a face
+    assert held.objects[0].turn_deg < 0.1 and held.objects[0].shift_m > 0.005  # it only comes down
