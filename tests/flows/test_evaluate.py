@@ -29,7 +29,9 @@ from tests.flows.backends import config
 from tests.pipeline.simple_backends import TABLE_DEPTH, box_frame
 
 CUBE = 0.08  # box_frame's boxes: 8 cm faces, 20 cm in front of the table
-SMALL = MetricsConfig(n_volume_samples=20_000, n_object_volume_samples=4_000, n_surface_points=256, n_object_surface_points=128)
+SMALL = MetricsConfig(
+    n_volume_samples=20_000, n_object_volume_samples=4_000, n_surface_points=256, n_object_surface_points=128
+)
 
 
 @pytest.fixture
@@ -59,7 +61,15 @@ def test_evaluate_dataset_scores_every_scene_beside_the_baselines(box_bop, tmp_p
     assert state.is_completed()
     result = state.result()
     assert sorted(result["scenes"]) == ["test-000000-000000", "test-000001-000000"]
-    assert set(result["methods"]) == {"pipeline", "pipeline_seed0", "pipeline_best_of_k", "partial", "hull_extrude"}
+    # The simulate stage's refined poses are scored as their own row.
+    assert set(result["methods"]) == {
+        "pipeline",
+        "pipeline_seed0",
+        "pipeline_best_of_k",
+        "pipeline_refined",
+        "partial",
+        "hull_extrude",
+    }
     pipeline = result["methods"]["pipeline"]
     # Boxes extruded back to the table around 8 cm cubes: overlapping, not equal.
     assert 0.2 < pipeline["miou"] < 0.9 and pipeline["objects"] == 3
@@ -84,6 +94,8 @@ def test_evaluate_dataset_scores_every_scene_beside_the_baselines(box_bop, tmp_p
     assert {row["scene_id"] for row in document["scenes"]} == set(result["scenes"])
 
     # Scoring what is committed computes nothing and gives the same numbers.
-    again = evaluate_dataset(str(box_bop), out, config=config(), metrics=SMALL, reconstruct=False, return_state=True).result()
+    again = evaluate_dataset(
+        str(box_bop), out, config=config(), metrics=SMALL, reconstruct=False, return_state=True
+    ).result()
     assert sum(c.computed for c in again["summary"].stages.values()) == 0
     assert again["methods"]["pipeline"]["miou"] == pytest.approx(pipeline["miou"])
