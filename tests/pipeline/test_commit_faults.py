@@ -28,9 +28,10 @@ from tests.support.scenes import assert_consistent, killed_write, partial_files,
 
 THREE_BOXES = ((-0.15, 0.0), (0.0, 0.02), (0.15, -0.02))
 ONE_BOX = ((0.05, 0.0),)
-COMMIT_WRITES = 12
-"""A one-object commit's writes: mesh, poses, glb, preview, the simulator's seven files (scene.xml,
-table and object URDFs, visual and collision meshes, scene.json, settle.json), the manifest."""
+COMMIT_WRITES = 14
+"""A one-object commit's writes: mesh, poses, glb, preview, the simulator's nine files (scene.xml,
+table and object URDFs, visual and collision meshes, scene.json, settle.json, and the physically
+refined refined.xml and refined.json), the manifest."""
 
 
 def _config(**replace) -> PipelineConfig:
