@@ -169,8 +169,9 @@ class TabletopParams(BaseModel):
         default=0.25,
         ge=0,
         le=1,
-        description="Share of the pixels just outside clearly coloured objects that must read above the table "
-        "for the frame's depth outlines to count as fattened, so that the halo band applies at all.",
+        description="How much larger the share of pixels reading above the table must be just outside clearly "
+        "coloured objects than a little further out, for the frame's depth outlines to count as fattened, so "
+        "that the halo band applies at all.",
     )
 
     @model_validator(mode="after")

@@ -243,9 +243,9 @@ def _depth_fattened(
 
     Measured beside the objects whose colour the table does not have (``coloured``, ``(H, W)``
     bool) and that stand on the table: over the band 2-4 pixels outside each one, the share
-    of the other pixels (``others``) that read above the table (``height`` over ``min_height``).
-    The median over objects must reach ``evidence``. With no such object to measure, the
-    depth is taken as fattened, as real sensors' is.
+    of the other pixels (``others``) that read above the table (``height`` over ``min_height``),
+    less that share 8-12 pixels out. The median over objects must reach ``evidence``. With no
+    such object to measure, the depth is taken as fattened, as real sensors' is.
     """
     objects = coloured & (height > _FATTENED_OBJECT_HEIGHT)
     objects = cv2.morphologyEx(objects.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)).astype(bool)
