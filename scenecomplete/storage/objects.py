@@ -71,7 +71,8 @@ def pin_object(fs: Any, path: str, info: dict[str, Any] | None = None) -> Pin:
 
 
 def read_range(fs: Any, pin: Pin, start: int | None = None, end: int | None = None) -> bytes:
-    """Bytes ``[start, end)`` of the pinned version (all of it without a range).
+    """Bytes ``[start, end)`` of the pinned version; without a range, the whole object as one
+    GET answers it (that version, or a newer one of its size where the store keeps no versions).
 
     Raises:
         ObjectChanged: the object is no longer that version (and the store keeps no other).
@@ -79,15 +80,25 @@ def read_range(fs: Any, pin: Pin, start: int | None = None, end: int | None = No
     from fsspec.asyn import sync
 
     ranged = {} if start is None else {"Range": f"bytes={start}-{(pin.size if end is None else end) - 1}"}
+    # One GET of the whole object answers with one whole version, the pinned one or a newer:
+    # only reads in ranges must all be of the version the first range was. Refusing a newer
+    # whole answer of the size the caller checked would fail readers of a key that is
+    # rewritten faster than they read it.
+    whole_newer_is_fine = start is None and not pin.version_id
+    request = {} if whole_newer_is_fine else pin.request()
 
     async def get() -> bytes:
         try:
-            answer = await fs._call_s3("get_object", Bucket=pin.bucket, Key=pin.key, **pin.request(), **ranged)
+            answer = await fs._call_s3("get_object", Bucket=pin.bucket, Key=pin.key, **request, **ranged)
         except OSError as error:
             if precondition_failed(error):
                 raise ObjectChanged(errno.ESTALE, f"{pin.bucket}/{pin.key} changed while it was read") from error
             raise
         try:
+            if whole_newer_is_fine and int(answer.get("ContentLength", -1)) == pin.size:
+                return await answer["Body"].read()
+            if whole_newer_is_fine:
+                raise ObjectChanged(errno.ESTALE, f"{pin.bucket}/{pin.key} changed size while it was read")
             if not pin.version_id and pin.etag and answer.get("ETag") and answer["ETag"] != pin.etag:
                 raise ObjectChanged(errno.ESTALE, f"{pin.bucket}/{pin.key} changed while it was read")
             return await answer["Body"].read()
