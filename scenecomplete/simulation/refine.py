@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from scenecomplete.simulation.settle import mujoco_module
+from scenecomplete.simulation.settle import body_pose, mujoco_module, steps
 
 if TYPE_CHECKING:
     from scenecomplete.simulation.params import ExportParams
@@ -36,11 +36,11 @@ def refine_poses(model, names: list[str], config: "ExportParams") -> dict[str, n
     data = mujoco.MjData(model)
     ids = {name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) for name in names}
     mujoco.mj_forward(model, data)
-    start = {name: _pose(data, i) for name, i in ids.items()}
+    start = {name: body_pose(data, i) for name, i in ids.items()}
     keep = _turns(model, data, ids.values()) if not config.refine_turns else None
     gravity = model.opt.gravity.copy()
     model.opt.gravity[:] = 0.0
-    for _ in range(_steps(config.refine_separate_s, model)):
+    for _ in range(steps(config.refine_separate_s, model)):
         mujoco.mj_step(model, data)
         # From rest at every step, a contact moves its bodies by a share of its depth: the
         # overlap shrinks geometrically and nothing gathers the speed to be thrown.
@@ -48,13 +48,13 @@ def refine_poses(model, names: list[str], config: "ExportParams") -> dict[str, n
         _hold(data, keep)
     model.opt.gravity[:] = gravity
     _damp(model, ids.values(), config.refine_damping_s)
-    for _ in range(_steps(config.refine_rest_s, model)):
+    for _ in range(steps(config.refine_rest_s, model)):
         mujoco.mj_step(model, data)
         _hold(data, keep)
     mujoco.mj_forward(model, data)
     found = {}
     for name, i in ids.items():
-        pose = _pose(data, i)
+        pose = body_pose(data, i)
         found[name] = pose if np.isfinite(pose).all() else start[name]
     return found
 
@@ -75,17 +75,6 @@ def _hold(data, keep: list[tuple[int, int, np.ndarray]] | None) -> None:
     for quaternion, spin, start in keep or ():
         data.qpos[quaternion : quaternion + 4] = start
         data.qvel[spin : spin + 3] = 0.0
-
-
-def _steps(seconds: float, model) -> int:
-    return int(round(seconds / model.opt.timestep))
-
-
-def _pose(data, body: int) -> np.ndarray:
-    pose = np.eye(4)
-    pose[:3, :3] = data.xmat[body].reshape(3, 3)
-    pose[:3, 3] = data.xpos[body]
-    return pose
 
 
 def _damp(model, bodies, tau: float) -> None:

@@ -52,8 +52,9 @@ def load_model(files: Mapping[str, bytes], folder: Path | None = None):
 
 def settle(model, names: list[str], config: "ExportParams") -> dict[str, dict[str, object]]:
     """Simulate ``model`` for ``config.settle_s`` seconds; per body name: ``displacement_m`` (of
-    its centre of mass), ``origin_displacement_m`` (of its frame's origin), ``rotation_deg``, ``penetration_m`` (deepest contact at t = 0), ``settled`` and ``settled_pose``
-    ``(4, 4)`` (object to world, after the simulation)."""
+    its centre of mass), ``origin_displacement_m`` (of its frame's origin), ``rotation_deg``,
+    ``penetration_m`` (deepest contact at t = 0), ``settled`` and ``settled_pose`` ``(4, 4)``
+    (object to world, after the simulation)."""
     mujoco = mujoco_module()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -62,7 +63,7 @@ def settle(model, names: list[str], config: "ExportParams") -> dict[str, dict[st
     # can's is 7 cm from its centre), and a small turn would then read as a large move.
     start = {name: (data.xipos[i].copy(), data.xquat[i].copy(), data.xpos[i].copy()) for name, i in ids.items()}
     depth = _penetrations(model, data)
-    for _ in range(int(round(config.settle_s / model.opt.timestep))):
+    for _ in range(steps(config.settle_s, model)):
         mujoco.mj_step(model, data)
     found = {}
     for name, i in ids.items():
@@ -71,9 +72,7 @@ def settle(model, names: list[str], config: "ExportParams") -> dict[str, dict[st
             moved = float(np.linalg.norm(data.xipos[i] - start[name][0]))
             origin_moved = float(np.linalg.norm(position - start[name][2]))
             turned = _quaternion_angle(quaternion, start[name][1])
-            pose = np.eye(4)
-            pose[:3, :3] = data.xmat[i].reshape(3, 3)
-            pose[:3, 3] = position
+            pose = body_pose(data, i)
         else:
             moved, origin_moved, turned, pose = UNSTABLE_M, UNSTABLE_M, 180.0, np.eye(4)
         found[name] = {
@@ -85,6 +84,19 @@ def settle(model, names: list[str], config: "ExportParams") -> dict[str, dict[st
             "settled_pose": pose,
         }
     return found
+
+
+def steps(seconds: float, model) -> int:
+    """Simulation steps in ``seconds`` at the model's time step."""
+    return int(round(seconds / model.opt.timestep))
+
+
+def body_pose(data, body: int) -> np.ndarray:
+    """The ``(4, 4)`` object-to-world pose of body id ``body`` in MuJoCo ``data``."""
+    pose = np.eye(4)
+    pose[:3, :3] = data.xmat[body].reshape(3, 3)
+    pose[:3, 3] = data.xpos[body]
+    return pose
 
 
 def _quaternion_angle(first: np.ndarray, second: np.ndarray) -> float:
